@@ -1,0 +1,29 @@
+# The two quick-start commands of the README: `make demo` and `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= out
+SYSTEM ?= pendulum
+
+.PHONY: setup demo test clean
+
+$(BIN)/lqrtree: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e ".[test]"
+	touch $(BIN)/lqrtree
+
+setup: $(BIN)/lqrtree
+
+demo: setup
+	$(BIN)/lqrtree build $(SYSTEM) --out $(OUT)/$(SYSTEM)
+	$(BIN)/lqrtree evaluate $(OUT)/$(SYSTEM) --samples 1000 --seed 0 | tee $(OUT)/$(SYSTEM)/evaluate.txt
+	$(BIN)/lqrtree plot $(OUT)/$(SYSTEM) --out $(OUT)/$(SYSTEM)/tree.png
+	$(BIN)/lqrtree simulate $(OUT)/$(SYSTEM) --x0 $$($(BIN)/python -c "import lqrtree.systems as s; print(','.join(map(str, s.get_system('$(SYSTEM)').demo_x0)))") \
+		--noise 0.05 --plot $(OUT)/$(SYSTEM)/simulate.png --animate $(OUT)/$(SYSTEM)/simulate.gif
+
+test: setup
+	$(BIN)/python -m pytest
+
+clean:
+	rm -rf $(OUT)

@@ -1,0 +1,252 @@
+"""The ``lqrtree`` command line (SPEC §3): build, evaluate, simulate, plot."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+
+class UserError(Exception):
+    """A mistake in the command's input: reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors follow the same one-line rule
+        raise UserError(message)
+
+
+def _positive_int(name):
+    def conv(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be at least 1, got {v}")
+        return v
+    return conv
+
+
+def _int(name):
+    def conv(s):
+        try:
+            return int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from None
+    return conv
+
+
+def _nonneg_float(name):
+    def conv(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
+        if not math.isfinite(v) or v < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {s!r}")
+        return v
+    return conv
+
+
+def _positive_float(name):
+    base = _nonneg_float(name)
+
+    def conv(s):
+        v = base(s)
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {s!r}")
+        return v
+    return conv
+
+
+def parse_vector(text: str, n: int, what: str = "--x0") -> np.ndarray:
+    """'v1,v2,...' with exactly n finite numbers."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        vals = np.array([float(p) for p in parts])
+    except ValueError:
+        raise UserError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n:
+        raise UserError(f"{what} needs {n} values for this system, got {len(vals)}")
+    if not np.all(np.isfinite(vals)):
+        raise UserError(f"{what} must be finite numbers (no NaN or inf), got {text!r}")
+    return vals
+
+
+def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .systems import SYSTEMS
+    from .verification import VERIFIERS
+    p = _Parser(prog="lqrtree", description="Feedback motion planning with LQR-trees.")
+    p.add_argument("--version", action="version", version=f"lqrtree {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    b = sub.add_parser("build", help="grow a tree and write DIR/tree.npz and DIR/report.json")
+    b.add_argument("system", choices=list(SYSTEMS), metavar="SYSTEM",
+                   help=f"one of: {', '.join(SYSTEMS)}")
+    b.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    b.add_argument("--seed", type=_int("--seed"), default=0, help="random seed (default 0)")
+    b.add_argument("--verifier", choices=list(VERIFIERS), default=None,
+                   help="funnel verifier (default: the system's documented default)")
+    b.add_argument("--max-iter", type=_positive_int("--max-iter"), default=500,
+                   help="stop after this many consecutive covered-or-failed samples (default 500)")
+    b.add_argument("--workers", type=_positive_int("--workers"), default=1,
+                   help="worker processes for extensions (default 1)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
+    e.add_argument("dir", metavar="DIR")
+    e.add_argument("--samples", type=_positive_int("--samples"), required=True)
+    e.add_argument("--seed", type=_int("--seed"), required=True)
+    e.add_argument("--noise", type=_nonneg_float("--noise"), default=0.0, metavar="SIGMA",
+                   help="white noise on the velocities' derivative (SPEC §6; default 0)")
+    e.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    s = sub.add_parser("simulate", help="one closed-loop simulation from --x0")
+    s.add_argument("dir", metavar="DIR")
+    s.add_argument("--x0", required=True, metavar="V1,V2,...")
+    s.add_argument("--noise", type=_nonneg_float("--noise"), default=0.0, metavar="SIGMA")
+    s.add_argument("--duration", type=_positive_float("--duration"), default=None, metavar="T")
+    s.add_argument("--seed", type=_int("--seed"), default=0)
+    s.add_argument("--plot", metavar="FILE", help="PNG of the trajectory over the funnels")
+    s.add_argument("--animate", metavar="FILE", help="GIF animation of the motion")
+    s.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    pl = sub.add_parser("plot", help="funnels and trajectories of the tree, PNG")
+    pl.add_argument("dir", metavar="DIR")
+    pl.add_argument("--out", required=True, metavar="FILE")
+    return p
+
+
+def _load(path: str):
+    from .tree import TreeFileError, load
+    try:
+        return load(path)
+    except TreeFileError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _writable_file(path: str, ext: str, what: str) -> None:
+    if not path.lower().endswith(ext):
+        raise UserError(f"{what} must name a {ext} file, got {path!r}")
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise UserError(f"{what}: directory {d} does not exist")
+
+
+def _atomic_json(path: str, obj: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def cmd_build(a) -> int:
+    from .planner import BuildOptions, build
+    from .systems import get_system
+    from .progress import BuildProgress
+    sys_ = get_system(a.system)
+    out = a.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserError(f"--out {out!r} exists and is not a directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
+    opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers)
+
+    def save(tree, rep):
+        tree.save(os.path.join(out, "tree.npz"))
+        _atomic_json(os.path.join(out, "report.json"), rep.to_json())
+
+    bar = BuildProgress(a.max_iter, disable=a.quiet)
+    try:
+        tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save)
+    finally:
+        bar.close()
+    if rep.interrupted:
+        print(f"interrupted: partial tree with {rep.nodes} nodes saved to {out}", file=sys.stderr)
+        return 130
+    if not a.quiet:
+        print(f"{rep.system}: {rep.nodes} nodes from {rep.samples} samples in {rep.wall_time_s:.1f} s "
+              f"({'converged' if rep.converged else 'not converged'}); wrote {out}/tree.npz, {out}/report.json",
+              file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(a) -> int:
+    from .evaluation import evaluate
+    tree = _load(a.dir)
+    res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:28s} {v}")
+    return 0
+
+
+def cmd_simulate(a) -> int:
+    from .evaluation import default_horizon, goal_success, rollouts
+    tree = _load(a.dir)
+    x0 = parse_vector(a.x0, tree.system.n)
+    if a.plot:
+        _writable_file(a.plot, ".png", "--plot")
+    if a.animate:
+        _writable_file(a.animate, ".gif", "--animate")
+    duration = a.duration or default_horizon(tree)
+    roll = rollouts(tree, x0[None], sigma=a.noise, seed=a.seed, duration=duration)
+    ok = bool(goal_success(tree, roll)[0])
+    res = {"x0": x0.tolist(), "duration_s": duration, "success": ok, "in_funnel_at_start": tree.contains(x0),
+           "impacts": int(roll.impacts[0]), "fallen": bool(roll.fallen[0]),
+           "x_final": roll.x[0, -1].tolist()}
+    if a.plot:
+        from .plots import plot_rollout
+        plot_rollout(tree, roll, a.plot)
+        res["plot"] = a.plot
+    if a.animate:
+        from .plots import animate_rollout
+        animate_rollout(tree, roll, a.animate)
+        res["animation"] = a.animate
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:20s} {v}")
+    return 0
+
+
+def cmd_plot(a) -> int:
+    from .plots import plot_tree
+    tree = _load(a.dir)
+    _writable_file(a.out, ".png", "--out")
+    plot_tree(tree, a.out)
+    print(f"wrote {a.out}", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        a = _parser().parse_args(argv)
+        return {"build": cmd_build, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
+                "plot": cmd_plot}[a.command](a)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

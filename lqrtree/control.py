@@ -1,0 +1,108 @@
+"""LQR at a fixed point and TVLQR along (hybrid) nominal trajectories.
+
+The time-varying solution is kept on a uniform grid per segment (each knot interval cut into
+``substeps`` RK4 steps), which is what the funnels, the tree and the controller index into: the
+look-up of a gain is then an integer division, not a search.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+from .systems.base import System
+from .trajectory import Segment, Trajectory
+
+
+def lqr(sys: System, x0: np.ndarray, u0: np.ndarray, Q=None, R=None):
+    """Infinite-horizon LQR at a fixed point: (K, S)."""
+    Q = sys.Q if Q is None else Q
+    R = sys.R if R is None else R
+    A, B = sys.jacobians(x0, u0)
+    S = solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ S)
+    return K, 0.5 * (S + S.T)
+
+
+@dataclass
+class GridSolution:
+    """TVLQR of one continuous segment sampled on its uniform grid ``t`` (G,)."""
+
+    t: np.ndarray       # (G,)
+    x0: np.ndarray      # (G, n) nominal state
+    u0: np.ndarray      # (G, m) nominal input
+    xd0: np.ndarray     # (G, n) nominal state velocity (d/dt of the interpolant)
+    S: np.ndarray       # (G, n, n) cost-to-go
+    Sdot: np.ndarray    # (G, n, n)
+    K: np.ndarray       # (G, m, n)
+
+
+def _riccati_rhs(S, A, B, Q, Rinv):
+    """dS/dt = -(Q - S B R^-1 B' S + S A + A' S)."""
+    SB = S @ B
+    return -(Q - SB @ Rinv @ SB.T + S @ A + A.T @ S)
+
+
+def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None,
+                  substeps: int = 4) -> GridSolution:
+    """Backward Riccati on one segment from ``S(t_f) = S_final`` (classical RK4, uniform grid)."""
+    Q = sys.Q if Q is None else Q
+    R = sys.R if R is None else R
+    Rinv = np.linalg.inv(R)
+    N = len(seg.t)
+    G = (N - 1) * substeps + 1
+    t = np.linspace(seg.t0, seg.tf, G)
+    h = t[1] - t[0]
+    tm = 0.5 * (t[:-1] + t[1:])
+    x_all, u_all = seg(np.concatenate([t, tm]))
+    A_all, B_all = sys.jacobians(x_all, u_all)
+    A, Am = A_all[:G], A_all[G:]
+    B, Bm = B_all[:G], B_all[G:]
+    S = np.empty((G, sys.n, sys.n))
+    S[-1] = S_final
+    for k in range(G - 2, -1, -1):
+        Sk = S[k + 1]
+        k1 = _riccati_rhs(Sk, A[k + 1], B[k + 1], Q, Rinv)
+        k2 = _riccati_rhs(Sk - 0.5 * h * k1, Am[k], Bm[k], Q, Rinv)
+        k3 = _riccati_rhs(Sk - 0.5 * h * k2, Am[k], Bm[k], Q, Rinv)
+        k4 = _riccati_rhs(Sk - h * k3, A[k], B[k], Q, Rinv)
+        Sn = Sk - h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        S[k] = 0.5 * (Sn + Sn.T)
+    Bt = np.swapaxes(B, -1, -2)
+    K = Rinv @ Bt @ S
+    SB = S @ B
+    Sdot = -(Q - SB @ Rinv @ np.swapaxes(SB, -1, -2) + S @ A + np.swapaxes(A, -1, -2) @ S)
+    return GridSolution(t, x_all[:G], u_all[:G], seg.derivative(t), S, Sdot, K)
+
+
+def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str = "saltation") -> np.ndarray:
+    """Linearisation of an impact: ``"reset"`` is the paper's A_cd = dCD/dx; ``"saltation"`` adds
+    the terms from the impact time moving with the state (the saltation matrix)."""
+    Acd = sys.reset_jacobian(x_minus)
+    if kind == "reset":
+        return Acd
+    if kind != "saltation":
+        raise ValueError(f"unknown jump linearisation {kind!r}")
+    f_minus = sys.f(x_minus, u_minus)
+    x_plus = sys.reset(x_minus)
+    f_plus = sys.f(x_plus, u_minus)
+    dg = sys.guard_gradient(x_minus)
+    return Acd + np.outer(f_plus - Acd @ f_minus, dg) / float(dg @ f_minus)
+
+
+def tvlqr(sys: System, traj: Trajectory, S_final: np.ndarray, Q=None, R=None, substeps: int = 4,
+          jump: str = "saltation") -> list[GridSolution]:
+    """TVLQR along a (hybrid) trajectory: Riccati per segment, S(t-) = J' S(t+) J at impacts."""
+    sols: list[GridSolution] = []
+    S_end = S_final
+    for i in range(len(traj.segments) - 1, -1, -1):
+        seg = traj.segments[i]
+        sol = tvlqr_segment(sys, seg, S_end, Q, R, substeps)
+        sols.append(sol)
+        if i > 0:
+            prev = traj.segments[i - 1]
+            J = jump_matrix(sys, prev.x[-1], prev.u[-1], jump)
+            S_end = J.T @ sol.S[0] @ J
+            S_end = 0.5 * (S_end + S_end.T)
+    return sols[::-1]

@@ -1,0 +1,78 @@
+"""``lqrtree evaluate``: run the tree's policy from many states and measure what it promises.
+
+Success (fixed point): the rollout is inside the goal's region of attraction during the whole
+last ``settle_s`` seconds of the horizon.  Success (limit cycle): at least ``min_steps`` impacts
+without a fall and inside the cycle's funnel at the end.  ``in_funnel_success_fraction`` is the
+success rate over the states that the tree claims (tree.contains), the soundness figure of the
+certificates; ``root_only_success_fraction`` runs the goal controller alone from the same states.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .policy import BatchPolicy
+from .simulation import simulate
+from .tree import Tree
+
+
+def default_horizon(tree: Tree) -> float:
+    tgo = float(np.max(tree.flat()["tgo"])) if len(tree.pieces) else 0.0
+    return max(tree.system.eval_horizon_s, tgo + tree.system.settle_s + 1.0)
+
+
+def goal_success(tree: Tree, roll) -> np.ndarray:
+    """Per rollout: did it reach and stay in the goal's funnel?"""
+    sys = tree.system
+    goal = tree.pieces[0]
+    if goal.stationary:
+        dt = roll.t[1] - roll.t[0]
+        last = max(1, int(round(sys.settle_s / dt)))
+        d = sys.wrap(roll.x[:, -last:] - goal.sol.x0[0])
+        V = np.einsum("bti,ij,btj->bt", d, goal.sol.S[0], d)
+        return np.all(V <= goal.rho[0], axis=1) & ~roll.fallen
+    from .limit_cycle import cycle_success
+    return cycle_success(tree, roll)
+
+
+def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: float = 0.0,
+             seed: int = 0, duration: float | None = None, dt: float | None = None):
+    pol = BatchPolicy(tree, root_only=root_only)
+    pol.reset(len(X0))
+    duration = default_horizon(tree) if duration is None else duration
+    dt = tree.system.control_dt if dt is None else dt
+    return simulate(tree.system, pol, X0, duration, dt, sigma=sigma, rng=np.random.default_rng([seed, 7]))
+
+
+def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int = 250,
+             progress: bool = False) -> dict:
+    """The report of SPEC §3 ``evaluate``."""
+    t0 = time.perf_counter()
+    sys = tree.system
+    rng = np.random.default_rng(seed)
+    X0 = sys.eval_region.sample(rng, samples)
+    inside = np.array([tree.contains(x) for x in X0], dtype=bool)
+    ok = np.zeros(samples, dtype=bool)
+    ok_root = np.zeros(samples, dtype=bool)
+    from .progress import counter
+    bar = counter(2 * samples, "evaluate", disable=not progress)
+    for a in range(0, samples, batch):
+        sl = slice(a, a + batch)
+        ok[sl] = goal_success(tree, rollouts(tree, X0[sl], sigma=sigma, seed=seed + a))
+        bar.update(len(X0[sl]))
+        ok_root[sl] = goal_success(tree, rollouts(tree, X0[sl], root_only=True, sigma=sigma, seed=seed + a))
+        bar.update(len(X0[sl]))
+    bar.close()
+    return {
+        "system": sys.name,
+        "samples": int(samples),
+        "seed": int(seed),
+        "noise_sigma": float(sigma),
+        "success_fraction": float(ok.mean()) if samples else float("nan"),
+        "in_funnel_fraction": float(inside.mean()) if samples else float("nan"),
+        "in_funnel_success_fraction": float(ok[inside].mean()) if inside.any() else float("nan"),
+        "root_only_success_fraction": float(ok_root.mean()) if samples else float("nan"),
+        "in_funnel_samples": int(inside.sum()),
+        "wall_time_s": time.perf_counter() - t0,
+    }

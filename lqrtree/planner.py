@@ -1,0 +1,234 @@
+"""Growing the tree (the paper's Alg. 2): sample, skip if covered, connect to the nearest node by
+collocation, stabilise by TVLQR with the parent's funnel as final cost, verify, add; stop after
+MAXITER consecutive samples that were covered or failed.
+
+Each extension is a pure function of (tree snapshot, sample, seed) — :func:`extend` — so that a
+batch of them can be mapped over worker processes; the results are then added in sample order,
+which keeps a build reproducible for a given seed and number of workers.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, asdict
+
+import numpy as np
+
+from . import __version__
+from .control import GridSolution, lqr, tvlqr
+from .systems import System, get_system
+from .trajopt import CollocationOptions, collocate
+from .tree import Piece, Tree
+from . import verification as ver
+
+
+@dataclass
+class BuildOptions:
+    """Everything a build depends on (stored in the tree's metadata)."""
+
+    verifier: str = "sampling"
+    seed: int = 0
+    max_iter: int = 500          #: stop after this many consecutive covered-or-failed samples
+    max_samples: int = 100_000   #: hard cap on samples drawn
+    max_nodes: int = 5_000
+    workers: int = 1
+    collocation: CollocationOptions = field(default_factory=CollocationOptions)
+    verifier_options: ver.VerifierOptions = field(default_factory=ver.VerifierOptions)
+    jump: str = "saltation"
+    substeps: int = 4
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Extension:
+    """Result of one attempt to connect a sample to the tree."""
+
+    success: bool
+    reason: str
+    sols: list[GridSolution] | None = None
+    rhos: list[np.ndarray] | None = None
+    parent_row: int = -1
+    timings: dict = field(default_factory=lambda: {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0})
+
+
+def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
+                  rng: np.random.Generator) -> np.ndarray:
+    if opts.verifier == "sampling":
+        return ver.sampling_rho(sys, sol, rho_final, opts.verifier_options, rng)
+    if opts.verifier == "simulation":
+        return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng)
+    if opts.verifier == "sos":
+        from .sos import sos_rho
+        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng)
+    raise ValueError(f"unknown verifier {opts.verifier!r}")
+
+
+def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
+    """A tree holding only the goal: the LQR at the fixed point and its region of attraction."""
+    if sys.x_goal is None:
+        raise NotImplementedError(f"{sys.name}: limit-cycle goals are built by lqrtree.limit_cycle")
+    xg, ug = sys.x_goal, sys.u_goal
+    K, S = lqr(sys, xg, ug)
+    vo = opts.verifier_options
+    if opts.verifier == "sampling":
+        rho = ver.sampling_goal_rho(sys, xg, ug, S, K, vo, rng)
+    elif opts.verifier == "simulation":
+        rho = ver.simulation_goal_rho(sys, xg, ug, S, K, vo, rng)
+    else:
+        from .sos import sos_goal_rho
+        rho = sos_goal_rho(sys, xg, ug, S, K, vo)
+    two = lambda a: np.stack([a, a])
+    sol = GridSolution(np.array([0.0, 1.0]), two(xg), two(ug), np.zeros((2, sys.n)), two(S),
+                       np.zeros((2, sys.n, sys.n)), two(K))
+    return Tree(sys, [Piece(sol, np.array([rho, rho]), 0, next_piece=0, next_index=0, stationary=True)])
+
+
+def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np.ndarray,
+           x_s: np.ndarray, seed, opts: BuildOptions) -> Extension:
+    """Try to connect sample ``x_s`` to the tree given by its rows (x0, S, rho) — a snapshot.
+
+    Returns the new branch (TVLQR grid and verified rho) ending at the nearest row, or the
+    reason it failed.  Never raises for planning failures.
+    """
+    rng = np.random.default_rng(seed)
+    tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
+    d = sys.wrap(x_s - x0)
+    cost = np.einsum("ki,kij,kj->k", d, S, d)
+    j = int(np.argmin(cost))
+    target = x0[j]
+    start = target + sys.wrap(x_s - target)
+    t = time.perf_counter()
+    res = collocate(sys, start, target, options=opts.collocation, rng=rng)
+    tm["trajopt"] = time.perf_counter() - t
+    if not res.success:
+        return Extension(False, f"collocation failed ({res.status})", timings=tm)
+    t = time.perf_counter()
+    sols = tvlqr(sys, res.trajectory, S[j], substeps=opts.substeps, jump=opts.jump)
+    tm["tvlqr"] = time.perf_counter() - t
+    t = time.perf_counter()
+    try:
+        r = verify_branch(sys, sols[0], float(rho[j]), opts, rng)
+    except Exception as exc:  # a numerically failed program rejects the branch, not the build
+        tm["verify"] = time.perf_counter() - t
+        return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
+    tm["verify"] = time.perf_counter() - t
+    if not r[0] > opts.verifier_options.rho_floor:
+        return Extension(False, "verified funnel is empty at the sample", timings=tm)
+    return Extension(True, "added", [sols[0]], [r], int(rows[j]), tm)
+
+
+def _snapshot(tree: Tree):
+    fl = tree.flat()
+    rows = np.nonzero(fl["rho"] > 0)[0]
+    return fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows
+
+
+@dataclass
+class BuildReport:
+    system: str
+    verifier: str
+    seed: int
+    samples: int = 0
+    nodes: int = 1
+    converged: bool = False
+    interrupted: bool = False
+    wall_time_s: float = 0.0
+    time_breakdown_s: dict = field(default_factory=lambda: {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0, "other": 0.0})
+    samples_inside: int = 0
+    samples_failed: int = 0
+    failure_reasons: dict = field(default_factory=dict)
+    version: str = __version__
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def build(system: System | str, opts: BuildOptions | None = None, *, progress=None,
+          checkpoint=None, checkpoint_every_s: float = 30.0) -> tuple[Tree, BuildReport]:
+    """Grow a tree (Alg. 2).  ``progress(report)`` is called after each sample;
+    ``checkpoint(tree, report)`` now and then and at the end.  Ctrl-C stops cleanly: the partial
+    tree and its report are returned with ``interrupted=True``."""
+    sys = get_system(system) if isinstance(system, str) else system
+    opts = opts or BuildOptions()
+    if opts.verifier not in ver.VERIFIERS:
+        raise ValueError(f"unknown verifier {opts.verifier!r} (choose from {', '.join(ver.VERIFIERS)})")
+    t_start = time.perf_counter()
+    rep = BuildReport(sys.name, opts.verifier, opts.seed)
+    rng = np.random.default_rng(opts.seed)
+    tv = time.perf_counter()
+    tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
+    rep.time_breakdown_s["verify"] += time.perf_counter() - tv
+    tree.meta = {"build_options": opts.to_json(), "system_description": sys.describe()}
+    streak = 0
+    if checkpoint is not None:          # the goal alone is already a usable tree
+        _finish(rep, t_start)
+        tree.meta["build_report"] = rep.to_json()
+        checkpoint(tree, rep)
+    last_ck = time.perf_counter()
+    pool = None
+    try:
+        if opts.workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+            pool = ProcessPoolExecutor(max_workers=opts.workers)
+        while streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes:
+            batch = []
+            while len(batch) < opts.workers and rep.samples < opts.max_samples:
+                x_s = sys.sample_region.sample(rng)
+                rep.samples += 1
+                if tree.contains(x_s):
+                    rep.samples_inside += 1
+                    streak += 1
+                    if streak >= opts.max_iter:
+                        break
+                    continue
+                batch.append((x_s, [opts.seed, rep.samples]))
+            if not batch:
+                continue
+            snap = _snapshot(tree)
+            if pool is None:
+                results = [extend(sys, *snap, x_s, sd, opts) for x_s, sd in batch]
+            else:
+                futs = [pool.submit(extend, sys, *snap, x_s, sd, opts) for x_s, sd in batch]
+                results = [f.result() for f in futs]
+            for (x_s, _), ext in zip(batch, results):
+                for k, v in ext.timings.items():
+                    rep.time_breakdown_s[k] += v
+                # a branch planned against the snapshot is still valid: the tree only grows
+                if ext.success and not tree.contains(x_s):
+                    tree.add_node(ext.sols, ext.rhos, ext.parent_row)
+                    streak = 0
+                elif ext.success:
+                    rep.samples_inside += 1
+                    streak += 1
+                else:
+                    rep.samples_failed += 1
+                    key = ext.reason.split(" (")[0]
+                    rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
+                    streak += 1
+            rep.nodes = tree.n_nodes
+            if progress is not None:
+                progress(rep, streak, opts.max_iter)
+            if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
+                _finish(rep, t_start)
+                tree.meta["build_report"] = rep.to_json()
+                checkpoint(tree, rep)
+                last_ck = time.perf_counter()
+        rep.converged = streak >= opts.max_iter
+    except KeyboardInterrupt:
+        rep.interrupted = True
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    rep.nodes = tree.n_nodes
+    _finish(rep, t_start)
+    tree.meta["build_report"] = rep.to_json()
+    if checkpoint is not None:
+        checkpoint(tree, rep)
+    return tree, rep
+
+
+def _finish(rep: BuildReport, t_start: float) -> None:
+    rep.wall_time_s = time.perf_counter() - t_start
+    tb = rep.time_breakdown_s
+    tb["other"] = max(0.0, rep.wall_time_s - tb["trajopt"] - tb["tvlqr"] - tb["verify"])

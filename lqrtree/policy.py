@@ -1,0 +1,139 @@
+"""The tree's feedback policy: find a funnel that holds the state, track its TVLQR, hand over to
+the parent at its end, and balance with the goal LQR.
+
+:class:`BatchPolicy` runs any number of independent closed loops at once (the evaluation
+rollouts); :class:`TreeController` is the single-state, stateful ``ctrl(t, x)`` of the public API,
+built on the same arrays.  It only ever sees (t, x), so it works inside outside simulators.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .tree import Tree
+
+
+class BatchPolicy:
+    """Vectorised tree policy over B closed loops."""
+
+    def __init__(self, tree: Tree, root_only: bool = False):
+        self.tree = tree
+        self.sys = tree.system
+        fl = tree.flat()
+        self.fl = fl
+        P = len(tree.pieces)
+        self.t0 = np.array([p.sol.t[0] for p in tree.pieces])
+        self.tf = np.array([p.sol.t[-1] for p in tree.pieces])
+        self.G = np.diff(fl["offsets"])
+        self.h = np.where(self.G > 1, (self.tf - self.t0) / np.maximum(self.G - 1, 1), 1.0)
+        self.next_piece = np.array([p.next_piece for p in tree.pieces])
+        self.next_t = np.array([tree.pieces[p.next_piece].sol.t[p.next_index] if p.next_piece >= 0 else 0.0
+                                for p in tree.pieces])
+        self.stationary = np.array([p.stationary for p in tree.pieces])
+        allowed = np.ones(len(fl["rho"]), dtype=bool)
+        if root_only:
+            allowed = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
+        self.allowed = allowed & (fl["rho"] > 0)
+        self.piece = np.zeros(0, dtype=int)
+        self.offset = np.zeros(0)
+        self._P = P
+
+    # ---- state --------------------------------------------------------------------------
+    def reset(self, batch: int = 1) -> None:
+        self.piece = np.full(batch, -1)
+        self.offset = np.zeros(batch)
+
+    def lookup(self, X: np.ndarray) -> np.ndarray:
+        """Best flat row per state: inside a funnel with the least time to go (ties: deepest
+        inside); states in no funnel get the row with the smallest V / rho."""
+        fl = self.fl
+        rows = np.nonzero(self.allowed)[0]
+        out = np.empty(len(X), dtype=int)
+        chunk = max(1, 2_000_000 // max(len(rows), 1))
+        for a in range(0, len(X), chunk):
+            Xc = X[a:a + chunk]
+            d = self.sys.wrap(Xc[:, None, :] - fl["x0"][rows][None])
+            v = np.einsum("bki,kij,bkj->bk", d, fl["S"][rows], d)
+            ratio = v / fl["rho"][rows]
+            inside = ratio <= 1.0
+            score = np.where(inside, fl["tgo"][rows][None] + 1e-3 * ratio, np.inf)
+            best_in = np.argmin(score, axis=1)
+            best_out = np.argmin(ratio, axis=1)
+            out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
+        return out
+
+    def _enter(self, which: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
+        r = self.lookup(X[which])
+        self.piece[which] = self.fl["piece"][r]
+        self.offset[which] = self.fl["t"][r] - t[which]
+
+    def _interp(self, tau: np.ndarray):
+        p = self.piece
+        g = (tau - self.t0[p]) / self.h[p]
+        g0 = np.clip(np.floor(g).astype(int), 0, np.maximum(self.G[p] - 2, 0))
+        a = np.clip(g - g0, 0.0, 1.0)
+        a = np.where(self.G[p] > 1, a, 0.0)
+        i0 = self.fl["offsets"][p] + g0
+        i1 = np.minimum(i0 + 1, self.fl["offsets"][p + 1] - 1)
+        return i0, i1, a
+
+    # ---- control ------------------------------------------------------------------------
+    def __call__(self, t, X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, float))
+        t = np.broadcast_to(np.asarray(t, float), (len(X),)).copy()
+        new = self.piece < 0
+        if new.any():
+            self._enter(new, t, X)
+        # hand over to the next piece at the end of the current one (possibly several)
+        for _ in range(8):
+            tau = t + self.offset
+            done = (~self.stationary[self.piece]) & (tau > self.tf[self.piece])
+            if not done.any():
+                break
+            p = self.piece[done]
+            self.offset[done] = self.next_t[p] + (tau[done] - self.tf[p]) - t[done]
+            self.piece[done] = self.next_piece[p]
+        tau = t + self.offset
+        fl = self.fl
+        i0, i1, a = self._interp(tau)
+        a2 = a[:, None]
+        x0 = (1 - a2) * fl["x0"][i0] + a2 * fl["x0"][i1]
+        d = self.sys.wrap(X - x0)
+        S = fl["S"][i0]
+        rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
+        outside = np.einsum("bi,bij,bj->b", d, S, d) > rho
+        if outside.any():
+            # left the current funnel (noise, a push): switch if another funnel holds the state
+            r = self.lookup(X[outside])
+            d_new = self.sys.wrap(X[outside] - fl["x0"][r])
+            holds = np.einsum("bi,bij,bj->b", d_new, fl["S"][r], d_new) <= fl["rho"][r]
+            idx = np.nonzero(outside)[0][holds]
+            if len(idx):
+                self.piece[idx] = fl["piece"][r[holds]]
+                self.offset[idx] = fl["t"][r[holds]] - t[idx]
+                tau = t + self.offset
+                i0, i1, a = self._interp(tau)
+                a2 = a[:, None]
+                x0 = (1 - a2) * fl["x0"][i0] + a2 * fl["x0"][i1]
+                d = self.sys.wrap(X - x0)
+        u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
+        K = (1 - a2[..., None]) * fl["K"][i0] + a2[..., None] * fl["K"][i1]
+        return self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
+
+
+class TreeController:
+    """``ctrl(t, x) -> u`` for one closed loop (SPEC §4); ``reset()`` forgets the funnel in use."""
+
+    def __init__(self, tree: Tree, root_only: bool = False):
+        self._batch = BatchPolicy(tree, root_only=root_only)
+        self._batch.reset(1)
+
+    def reset(self) -> None:
+        self._batch.reset(1)
+
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
+        return self._batch(t, np.asarray(x, float)[None])[0]
+
+    @property
+    def piece(self) -> int:
+        """Index of the piece being tracked (-1 before the first call)."""
+        return int(self._batch.piece[0])

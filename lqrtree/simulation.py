@@ -1,0 +1,99 @@
+"""Closed-loop simulation of many initial states at once, with noise and impacts.
+
+Integration is classical RK4 at the controller's sample time with the input held over the step
+(how a digital controller runs).  Noise (SPEC §6) is white Gaussian on the velocity coordinates'
+derivative, added by Euler–Maruyama: v += sigma * sqrt(dt) * N(0, 1) after each step.  For hybrid
+systems each step is checked for a guard crossing, the crossing time is found by bisection on the
+step length (to 1e-10 of the step), the reset applied and the rest of the step integrated.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .systems.base import System
+
+
+@dataclass
+class Rollout:
+    t: np.ndarray          # (T,)
+    x: np.ndarray          # (B, T, n)
+    u: np.ndarray          # (B, T, m) input applied from t_k to t_k+1
+    impacts: np.ndarray    # (B,) number of impacts
+    fallen: np.ndarray     # (B,) fell (hybrid) or diverged (non-finite state)
+    impact_times: list     # per rollout, the impact times
+
+
+def _rk4(sys: System, x: np.ndarray, u: np.ndarray, h) -> np.ndarray:
+    h = np.asarray(h)[..., None] if np.ndim(h) else h
+    k1 = sys.f(x, u)
+    k2 = sys.f(x + 0.5 * h * k1, u)
+    k3 = sys.f(x + 0.5 * h * k2, u)
+    k4 = sys.f(x + h * k3, u)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _step_hybrid(sys: System, x: np.ndarray, u: np.ndarray, dt: float):
+    """One step with impact handling; returns (x_next, impacted mask, crossing fraction)."""
+    xn = _rk4(sys, x, u, dt)
+    g0, g1 = sys.guard(x), sys.guard(xn)
+    hit = (g0 > 0) & (g1 <= 0)
+    frac = np.ones(len(x))
+    if not hit.any():
+        return xn, hit, frac
+    idx = np.nonzero(hit)[0]
+    lo, hi = np.zeros(len(idx)), np.ones(len(idx))
+    xa, ua = x[idx], u[idx]
+    for _ in range(34):  # 2^-34 of a step: < 1e-10 * dt
+        mid = 0.5 * (lo + hi)
+        gm = sys.guard(_rk4(sys, xa, ua, mid * dt))
+        below = gm <= 0
+        hi = np.where(below, mid, hi)
+        lo = np.where(below, lo, mid)
+    xc = _rk4(sys, xa, ua, hi * dt)
+    real = sys.guard_active(xc)
+    xplus = sys.reset(xc)
+    after = _rk4(sys, xplus, ua, (1 - hi) * dt)
+    xn[idx[real]] = after[real]
+    hit[idx[~real]] = False
+    frac[idx] = np.where(real, hi, 1.0)
+    return xn, hit, frac
+
+
+def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0.01, *,
+             sigma: float = 0.0, rng: np.random.Generator | None = None, t0: float = 0.0,
+             stop_on_fall: bool = True) -> Rollout:
+    """Run ``policy(t, X) -> U`` (batched over rows of X) from the states ``x0`` (B, n)."""
+    x = np.atleast_2d(np.asarray(x0, float)).copy()
+    B = len(x)
+    steps = int(round(duration / dt))
+    rng = rng or np.random.default_rng(0)
+    vel = np.zeros(sys.n, dtype=bool)
+    vel[sys.n // 2:] = True
+    T = t0 + dt * np.arange(steps + 1)
+    xs = np.empty((B, steps + 1, sys.n))
+    us = np.zeros((B, steps + 1, sys.m))
+    xs[:, 0] = x
+    impacts = np.zeros(B, dtype=int)
+    times: list[list[float]] = [[] for _ in range(B)]
+    fallen = np.zeros(B, dtype=bool)
+    for k in range(steps):
+        u = policy(T[k], x)
+        us[:, k] = u
+        if sys.hybrid:
+            x, hit, frac = _step_hybrid(sys, x, u, dt)
+            impacts += hit
+            for i in np.nonzero(hit)[0]:
+                times[i].append(T[k] + frac[i] * dt)
+        else:
+            x = _rk4(sys, x, u, dt)
+        if sigma > 0:
+            x[:, vel] += sigma * np.sqrt(dt) * rng.standard_normal((B, int(vel.sum())))
+        bad = ~np.all(np.isfinite(x), axis=1) | sys.fallen(x)
+        if stop_on_fall:
+            x[bad | fallen] = xs[bad | fallen, k]      # freeze fallen rollouts
+        fallen |= bad
+        xs[:, k + 1] = x
+    us[:, -1] = us[:, -2] if steps else 0.0
+    return Rollout(T, xs, us, impacts, fallen, times)

@@ -1,0 +1,144 @@
+"""The one interface every system implements.
+
+All dynamics functions are vectorised: ``x`` has shape ``(..., n)`` and ``u`` shape ``(..., m)``;
+the leading batch dimensions broadcast.  Jacobians are exact (analytic), never finite differences.
+
+A system may be hybrid: it then has a guard function whose zero crossing (from positive to
+non-positive, see :attr:`System.guard_direction`) triggers the reset (collision) map.  Fixed-point
+systems simply leave ``hybrid = False``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box of states; angle coordinates are understood wrapped."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def sample(self, rng: np.random.Generator, k: int | None = None) -> np.ndarray:
+        shape = (len(self.low),) if k is None else (k, len(self.low))
+        return rng.uniform(self.low, self.high, size=shape)
+
+    def contains(self, x: np.ndarray) -> np.ndarray:
+        return np.all((x >= self.low) & (x <= self.high), axis=-1)
+
+
+class System:
+    """Continuous (possibly hybrid) control-affine-or-not dynamics ``xdot = f(x, u)``."""
+
+    name: str = "system"
+    n: int = 0
+    m: int = 0
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    #: coordinates that are angles of revolute joints wrapped to [-pi, pi) (periodic in them)
+    wrap_mask: np.ndarray = np.zeros(0, dtype=bool)
+    u_min: np.ndarray = np.zeros(0)
+    u_max: np.ndarray = np.zeros(0)
+    Q: np.ndarray = np.zeros((0, 0))
+    R: np.ndarray = np.zeros((0, 0))
+    #: region that the tree samples from, and region that ``evaluate`` draws initial states from
+    sample_region: Box
+    eval_region: Box
+    #: fixed-point goal (None for a limit-cycle goal)
+    x_goal: np.ndarray | None = None
+    u_goal: np.ndarray | None = None
+    hybrid: bool = False
+    #: controller sample time and integration step of rollouts [s]
+    control_dt: float = 0.01
+    #: shortest rollout of ``evaluate`` [s], and how long the goal must hold the state at its end
+    eval_horizon_s: float = 10.0
+    settle_s: float = 1.0
+    #: guard crossings count when guard(x) goes from > 0 to <= 0 (direction -1)
+    guard_direction: int = -1
+
+    # ---- continuous dynamics -------------------------------------------------------------
+    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """State derivative, shape (..., n)."""
+        raise NotImplementedError
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ``(df/dx, df/du)`` with shapes (..., n, n) and (..., n, m)."""
+        raise NotImplementedError
+
+    # ---- hybrid parts (only for hybrid systems) -------------------------------------------
+    def guard(self, x: np.ndarray) -> np.ndarray:
+        """Scalar guard function, shape (...,); an impact when it crosses zero downwards."""
+        raise NotImplementedError
+
+    def guard_gradient(self, x: np.ndarray) -> np.ndarray:
+        """d guard / dx, shape (..., n)."""
+        raise NotImplementedError
+
+    def guard_active(self, x: np.ndarray) -> np.ndarray:
+        """Whether a zero of the guard at x is a real impact (e.g. not the mid-stance scuff)."""
+        return np.ones(np.shape(x)[:-1], dtype=bool)
+
+    def reset(self, x: np.ndarray) -> np.ndarray:
+        """Collision map x+ = CD(x-), shape (..., n)."""
+        raise NotImplementedError
+
+    def reset_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """dCD/dx, shape (..., n, n)."""
+        raise NotImplementedError
+
+    def fallen(self, x: np.ndarray) -> np.ndarray:
+        """True where the state is a fall (cannot recover); shape (...,)."""
+        return np.zeros(np.shape(x)[:-1], dtype=bool)
+
+    #: a state that the demo (`make demo`) simulates from
+    demo_x0: tuple[float, ...] = ()
+    #: (i, j) coordinate pairs of the phase-plane figures
+    phase_planes: tuple[tuple[int, int], ...] = ((0, 1),)
+
+    def draw(self, ax, x: np.ndarray) -> None:
+        """Draw the system in state x on a matplotlib axis (animations)."""
+        raise NotImplementedError(f"{self.name} has no drawing")
+
+    #: documented planning defaults (see :meth:`build_options`)
+    default_verifier: str = "sampling"
+    collocation_defaults: dict = {}
+
+    def build_options(self, verifier: str | None = None, **overrides):
+        """The build options this system is documented to use, with ``overrides`` applied."""
+        from ..planner import BuildOptions
+        from ..trajopt import CollocationOptions
+        opts = BuildOptions(verifier=verifier or self.default_verifier,
+                            collocation=CollocationOptions(**self.collocation_defaults))
+        for k, v in overrides.items():
+            if v is not None:
+                setattr(opts, k, v)
+        return opts
+
+    # ---- helpers shared by every system ------------------------------------------------------
+    def wrap(self, dx: np.ndarray) -> np.ndarray:
+        """Wrap the periodic (angle) coordinates of a state difference to [-pi, pi)."""
+        if not np.any(self.wrap_mask):
+            return dx
+        dx = np.array(dx, dtype=float, copy=True)
+        dx[..., self.wrap_mask] = (dx[..., self.wrap_mask] + np.pi) % (2 * np.pi) - np.pi
+        return dx
+
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.u_min, self.u_max)
+
+    def describe(self) -> dict:
+        """JSON-able description of the system and its documented defaults."""
+        return {
+            "name": self.name,
+            "state_names": list(self.state_names),
+            "input_names": list(self.input_names),
+            "u_min": self.u_min.tolist(),
+            "u_max": self.u_max.tolist(),
+            "Q": np.asarray(self.Q).tolist(),
+            "R": np.asarray(self.R).tolist(),
+            "sample_region": [self.sample_region.low.tolist(), self.sample_region.high.tolist()],
+            "eval_region": [self.eval_region.low.tolist(), self.eval_region.high.tolist()],
+            "hybrid": self.hybrid,
+        }

@@ -1,0 +1,63 @@
+"""The torque-limited simple pendulum (pydrake ``PendulumPlant`` parameters)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Box, System
+
+
+class Pendulum(System):
+    """x = [theta, thetadot], theta = 0 hanging down; goal upright (theta = pi).
+
+    ml^2 thetaddot = u - b thetadot - m g l sin(theta)   (as pydrake's PendulumPlant).
+    """
+
+    name = "pendulum"
+    n, m = 2, 1
+    state_names = ("theta", "thetadot")
+    input_names = ("tau",)
+    demo_x0 = (0.1, 0.0)
+
+    def __init__(self, mass: float = 1.0, length: float = 0.5, damping: float = 0.1,
+                 gravity: float = 9.81, torque_limit: float = 3.0):
+        self.mass, self.length, self.damping, self.gravity = mass, length, damping, gravity
+        self.wrap_mask = np.array([True, False])
+        self.u_min = np.array([-torque_limit])
+        self.u_max = np.array([torque_limit])
+        self.Q = np.diag([10.0, 1.0])
+        self.R = np.array([[15.0]])
+        self.sample_region = Box(np.array([-np.pi, -5.0]), np.array([np.pi, 5.0]))
+        self.eval_region = self.sample_region
+        self.x_goal = np.array([np.pi, 0.0])
+        self.u_goal = np.array([0.0])
+
+    def draw(self, ax, x):
+        tip = self.length * np.array([np.sin(x[0]), -np.cos(x[0])])
+        ax.plot([0, tip[0]], [0, tip[1]], "k-", lw=3)
+        ax.plot(*tip, "o", color="tab:blue", ms=14)
+        ax.set_xlim(-1.3 * self.length, 1.3 * self.length)
+        ax.set_ylim(-1.3 * self.length, 1.3 * self.length)
+        ax.set_aspect("equal")
+
+    def f(self, x, u):
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        ml2 = self.mass * self.length**2
+        th, thd = x[..., 0], x[..., 1]
+        thdd = (u[..., 0] - self.damping * thd
+                - self.mass * self.gravity * self.length * np.sin(th)) / ml2
+        thd, thdd = np.broadcast_arrays(thd, thdd)
+        return np.stack([thd, thdd], axis=-1)
+
+    def jacobians(self, x, u):
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        ml2 = self.mass * self.length**2
+        A = np.zeros(batch + (2, 2))
+        A[..., 0, 1] = 1.0
+        A[..., 1, 0] = -self.gravity / self.length * np.cos(x[..., 0])
+        A[..., 1, 1] = -self.damping / ml2
+        B = np.zeros(batch + (2, 1))
+        B[..., 1, 0] = 1.0 / ml2
+        return A, B

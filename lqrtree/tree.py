@@ -1,0 +1,221 @@
+"""The LQR-tree: funnelled pieces of trajectories pointing, piece by piece, at the goal.
+
+Storage is flat on purpose: every grid point of every piece is one row of a few big arrays
+(nominal state, S, rho, ...), so that "is x in some funnel", "which funnel is nearest" and the
+policy's look-up are vectorised array operations, and the file is plain arrays plus JSON.
+
+A *piece* is one continuous segment with its TVLQR grid and funnel; it hands over to
+``next_piece`` at grid index ``next_index`` when it ends (through an impact when ``impact``).
+A *node* is one trajectory of the tree (a chain of pieces); node 0 is the goal.  For a fixed-point
+goal, piece 0 is *stationary*: its two identical rows hold the LQR and the region of attraction.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .control import GridSolution
+from .funnel import half_widths
+from .systems import System, get_system
+
+FORMAT = "lqrtree-tree"
+FORMAT_VERSION = 1
+_PIECE_FIELDS = ("t", "x0", "u0", "xd0", "S", "Sdot", "K")
+
+
+class TreeFileError(ValueError):
+    """A tree file that is missing, truncated, corrupted or not ours."""
+
+
+@dataclass
+class Piece:
+    sol: GridSolution
+    rho: np.ndarray
+    node: int
+    next_piece: int = -1
+    next_index: int = 0
+    impact: bool = False
+    stationary: bool = False
+
+
+@dataclass
+class Tree:
+    system: System
+    pieces: list[Piece] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._flat = None
+
+    # ---- construction ------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return 1 + max((p.node for p in self.pieces), default=0)
+
+    def add_node(self, sols: list[GridSolution], rhos: list[np.ndarray], parent_entry: int,
+                 impacts: list[bool] | None = None) -> int:
+        """Append a trajectory whose last piece ends at flat row ``parent_entry`` of the tree."""
+        node = self.n_nodes
+        p_piece, p_index = self.flat()["piece"][parent_entry], self.flat()["index"][parent_entry]
+        first = len(self.pieces)
+        impacts = impacts or [False] * (len(sols) - 1)
+        for i, (sol, rho) in enumerate(zip(sols, rhos)):
+            last = i == len(sols) - 1
+            self.pieces.append(Piece(sol, np.asarray(rho, float), node,
+                                     next_piece=int(p_piece) if last else first + i + 1,
+                                     next_index=int(p_index) if last else 0,
+                                     impact=False if last else bool(impacts[i])))
+        self._flat = None
+        return node
+
+    # ---- flat view ------------------------------------------------------------------------
+    def flat(self) -> dict:
+        """Concatenated rows of all pieces (cached until the tree changes)."""
+        if self._flat is not None:
+            return self._flat
+        offs = np.cumsum([0] + [len(p.sol.t) for p in self.pieces])
+        cat = {k: np.concatenate([getattr(p.sol, k) for p in self.pieces]) for k in _PIECE_FIELDS}
+        rho = np.concatenate([p.rho for p in self.pieces])
+        piece = np.concatenate([np.full(len(p.sol.t), i) for i, p in enumerate(self.pieces)])
+        index = np.concatenate([np.arange(len(p.sol.t)) for p in self.pieces])
+        # time to the goal along the chain of pieces (goal pieces have 0); a node's parent is
+        # older and a node's pieces hand over forwards, so one pass in this order suffices
+        end_tgo = np.zeros(len(self.pieces))
+        order = sorted(range(len(self.pieces)), key=lambda i: (self.pieces[i].node, -i))
+        tgo = np.zeros(len(rho))
+        for i in order:
+            p = self.pieces[i]
+            if p.node == 0:
+                continue
+            q = self.pieces[p.next_piece]
+            end_tgo[i] = 0.0 if q.node == 0 else q.sol.t[-1] - q.sol.t[p.next_index] + end_tgo[p.next_piece]
+            tgo[offs[i]:offs[i + 1]] = p.sol.t[-1] - p.sol.t + end_tgo[i]
+        self._flat = dict(cat, rho=rho, piece=piece, index=index, offsets=offs, tgo=tgo,
+                          hw=half_widths(cat["S"], rho))
+        return self._flat
+
+    # ---- queries ----------------------------------------------------------------------------
+    def values(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """V of state x at the given flat rows (all rows by default)."""
+        fl = self.flat()
+        rows = slice(None) if rows is None else rows
+        d = self.system.wrap(np.asarray(x, float) - fl["x0"][rows])
+        return np.einsum("ki,kij,kj->k", d, fl["S"][rows], d)
+
+    def containing(self, x: np.ndarray) -> np.ndarray:
+        """Flat rows whose funnel slice contains x (box prefilter, then the quadratic form)."""
+        fl = self.flat()
+        d = np.abs(self.system.wrap(np.asarray(x, float) - fl["x0"]))
+        cand = np.nonzero(np.all(d <= fl["hw"], axis=1))[0]
+        if len(cand) == 0:
+            return cand
+        return cand[self.values(x, cand) <= fl["rho"][cand]]
+
+    def contains(self, x: np.ndarray) -> bool:
+        """True when x lies in a verified funnel (at some time of some branch)."""
+        return len(self.containing(x)) > 0
+
+    def nearest(self, x: np.ndarray) -> int:
+        """Flat row minimising the TVLQR cost-to-go metric V(x, t) over rows with a funnel."""
+        fl = self.flat()
+        v = self.values(x)
+        v[fl["rho"] <= 0] = np.inf
+        return int(np.argmin(v))
+
+    def controller(self, root_only: bool = False):
+        from .policy import TreeController
+        return TreeController(self, root_only=root_only)
+
+    def goal_trajectory(self):
+        """(t_k, x_k, u_k): the fixed point (one sample) or the limit cycle over one period."""
+        goal = [p for p in self.pieces if p.node == 0]
+        if goal[0].stationary:
+            s = goal[0].sol
+            return s.t[:1].copy(), s.x0[:1].copy(), s.u0[:1].copy()
+        t = np.concatenate([p.sol.t for p in goal])
+        return t, np.concatenate([p.sol.x0 for p in goal]), np.concatenate([p.sol.u0 for p in goal])
+
+    # ---- files ------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write plain arrays plus JSON metadata, atomically (temporary file, then rename)."""
+        path = os.fspath(path)
+        if os.path.isdir(path):
+            path = os.path.join(path, "tree.npz")
+        fl = self.flat()
+        arrays = {k: fl[k] for k in _PIECE_FIELDS}
+        arrays["rho"] = fl["rho"]
+        arrays["offsets"] = fl["offsets"]
+        arrays["piece_table"] = np.array(
+            [[p.node, p.next_piece, p.next_index, int(p.impact), int(p.stationary)] for p in self.pieces],
+            dtype=np.int64).reshape(-1, 5)
+        meta = dict(self.meta, format=FORMAT, format_version=FORMAT_VERSION, version=__version__,
+                    system=self.system.name)
+        arrays["metadata"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        d = os.path.dirname(os.path.abspath(path))
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=".tree-", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+
+def load(path: str | os.PathLike) -> Tree:
+    """Load a tree file (or a directory holding tree.npz); never executes code from it."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        path = os.path.join(path, "tree.npz")
+    if not os.path.isfile(path):
+        raise TreeFileError(f"no tree file at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise TreeFileError(f"{path} is not a readable tree file ({type(exc).__name__}: {exc})") from None
+    try:
+        meta = json.loads(bytes(data["metadata"]).decode())
+    except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+        raise TreeFileError(f"{path} has no valid lqrtree metadata") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise TreeFileError(f"{path} is not an lqrtree tree file")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise TreeFileError(f"{path} has tree format version {meta.get('format_version')}, "
+                            f"this lqrtree reads version {FORMAT_VERSION}")
+    try:
+        system = get_system(meta["system"])
+        offs = data["offsets"].astype(int)
+        table = data["piece_table"].astype(int)
+        n, m = system.n, system.m
+        G = int(offs[-1])
+        shapes = {"t": (G,), "x0": (G, n), "u0": (G, m), "xd0": (G, n), "S": (G, n, n),
+                  "Sdot": (G, n, n), "K": (G, m, n), "rho": (G,)}
+        for k, shp in shapes.items():
+            if data[k].shape != shp or not np.all(np.isfinite(data[k])):
+                raise TreeFileError(f"{path}: array {k!r} is malformed")
+        if len(table) != len(offs) - 1 or np.any(np.diff(offs) < 1):
+            raise TreeFileError(f"{path}: piece table is malformed")
+        pieces = []
+        for i, (node, nxt, nidx, imp, stat) in enumerate(table):
+            a, b = offs[i], offs[i + 1]
+            sol = GridSolution(*(data[k][a:b] for k in _PIECE_FIELDS))
+            pieces.append(Piece(sol, data["rho"][a:b], int(node), int(nxt), int(nidx), bool(imp), bool(stat)))
+    except KeyError as exc:
+        raise TreeFileError(f"{path}: missing entry {exc}") from None
+    except ValueError as exc:
+        if isinstance(exc, TreeFileError):
+            raise
+        raise TreeFileError(f"{path}: {exc}") from None
+    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
+    return Tree(system, pieces, meta)

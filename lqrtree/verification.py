@@ -1,0 +1,196 @@
+"""Verifiers that certify (or estimate) funnel sizes rho(t).
+
+* ``sampling``  — the Lyapunov conditions (V̇ <= ρ̇ on the boundary, true dynamics, saturation
+  included) checked at many points of each grid time's boundary ellipsoid; rho found backwards in
+  time by bisection, interval by interval.  No SDP: fast, not a proof between the sampled points.
+* ``simulation`` — Reist & Tedrake (2010): start with a large funnel, simulate the closed loop
+  from states drawn inside it, and shrink it to exclude every rollout that misses the end set.
+* ``sos`` — sums of squares on a Taylor model (see :mod:`lqrtree.sos`).
+
+Every verifier returns a rho array on the branch grid with rho[-1] = the end set's level.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .control import GridSolution
+from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_directions
+from .systems.base import System
+
+VERIFIERS = ("sampling", "simulation", "sos")
+
+
+@dataclass
+class VerifierOptions:
+    """Documented defaults of the verifiers."""
+
+    directions: int = 256        #: boundary directions per grid time (sampling verifier)
+    bisection_steps: int = 30
+    growth: float = 4.0          #: rho(t_k) <= growth * rho(t_k+1): bounds the bisection bracket
+    rho_floor: float = 1e-6      #: funnels whose start level is below this are rejected
+    sim_samples: int = 200       #: rollouts per round (simulation verifier)
+    sim_rounds: int = 30
+    sim_rho_init: float = 1e3    #: the large initial funnel level (simulation verifier)
+    shrink: float = 0.99         #: a failed rollout's states are excluded with this factor
+    goal_radii: int = 60         #: radii scanned per direction for the goal region of attraction
+    goal_rho_max: float = 1e3
+    goal_horizon_s: float = 5.0  #: rollout length for the goal (simulation verifier)
+
+
+# ------------------------------------------------------------------------------------------
+# sampling verifier
+# ------------------------------------------------------------------------------------------
+def _vdot_at(sys: System, sol: GridSolution, k: int, pts: np.ndarray) -> np.ndarray:
+    return closed_loop_vdot(sys, pts, sol.x0[k], sol.u0[k], sol.xd0[k], sol.S[k], sol.Sdot[k], sol.K[k])
+
+
+def sampling_rho(sys: System, sol: GridSolution, rho_final: float, opt: VerifierOptions,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Largest piecewise-linear rho (backwards, interval by interval) with
+    V̇ <= ρ̇ at sampled boundary points of both ends of every grid interval."""
+    G = len(sol.t)
+    dirs = unit_directions(sys.n, opt.directions, rng)
+    unit = boundary_points(sol.S, 1.0, dirs)            # (G, k, n) points with V = 1
+    rho = np.empty(G)
+    rho[-1] = rho_final
+    for k in range(G - 2, -1, -1):
+        h = sol.t[k + 1] - sol.t[k]
+        r1 = rho[k + 1]
+        if r1 <= 0:
+            rho[:k + 1] = 0.0
+            break
+        vd1 = np.max(_vdot_at(sys, sol, k + 1, np.sqrt(r1) * unit[k + 1]))
+        # the far end's condition V̇(t_k+1) <= (r1 - r0)/h caps r0 directly
+        cap = r1 - h * vd1 if vd1 > 0 else opt.growth * r1
+        cap = min(cap, opt.growth * r1)
+
+        def ok(r0: float) -> bool:
+            rdot = (r1 - r0) / h
+            return bool(np.max(_vdot_at(sys, sol, k, np.sqrt(r0) * unit[k])) <= rdot)
+
+        if cap <= 0:
+            rho[:k + 1] = 0.0
+            break
+        if ok(cap):
+            rho[k] = cap
+            continue
+        lo, hi = 0.0, cap
+        for _ in range(opt.bisection_steps):
+            mid = 0.5 * (lo + hi)
+            if ok(mid):
+                lo = mid
+            else:
+                hi = mid
+        rho[k] = lo
+    return rho
+
+
+def sampling_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: np.ndarray,
+                      opt: VerifierOptions, rng: np.random.Generator) -> float:
+    """Largest rho with V̇ < 0 at every sampled state of {0 < V <= rho} (radial scan)."""
+    dirs = unit_directions(sys.n, opt.directions, rng)
+    unit = boundary_points(S, 1.0, dirs)                         # (k, n)
+    levels = np.geomspace(1e-4, opt.goal_rho_max, opt.goal_radii)
+    pts = np.sqrt(levels)[:, None, None] * unit[None]            # (L, k, n)
+    zeros = np.zeros((sys.n, sys.n))
+    vd = closed_loop_vdot(sys, pts, x0, u0, np.zeros(sys.n), S, zeros, K)
+    bad = np.any(vd >= 0, axis=1)
+    if not bad.any():
+        return float(levels[-1])
+    first = int(np.argmax(bad))
+    if first == 0:
+        return 0.0
+    # refine between the last good level and the first bad one
+    lo, hi = levels[first - 1], levels[first]
+    for _ in range(opt.bisection_steps):
+        mid = np.sqrt(lo * hi)
+        if np.any(closed_loop_vdot(sys, np.sqrt(mid) * unit, x0, u0, np.zeros(sys.n), S, zeros, K) >= 0):
+            hi = mid
+        else:
+            lo = mid
+    return float(lo)
+
+
+# ------------------------------------------------------------------------------------------
+# simulation verifier (falsification by rollouts)
+# ------------------------------------------------------------------------------------------
+def _rollout_branch(sys: System, sol: GridSolution, X: np.ndarray, k0: np.ndarray) -> np.ndarray:
+    """Closed-loop RK4 rollouts along one segment's grid from grid index k0 (per state) to the end.
+    Returns the states at every grid index (B, G, n); entries before k0 are NaN."""
+    B, n = X.shape
+    G = len(sol.t)
+    out = np.full((B, G, n), np.nan)
+    out[np.arange(B), k0] = X
+    x = X.copy()
+    h = sol.t[1] - sol.t[0]
+    for k in range(int(k0.min()), G - 1):
+        active = k0 <= k
+        xa = x[active]
+
+        def fcl(xx, a):
+            # gains interpolated linearly across the step (a in [0, 1])
+            x0 = (1 - a) * sol.x0[k] + a * sol.x0[k + 1]
+            u0 = (1 - a) * sol.u0[k] + a * sol.u0[k + 1]
+            Kk = (1 - a) * sol.K[k] + a * sol.K[k + 1]
+            u = sys.saturate(u0 - sys.wrap(xx - x0) @ Kk.T)
+            return sys.f(xx, u)
+
+        k1 = fcl(xa, 0.0)
+        k2 = fcl(xa + 0.5 * h * k1, 0.5)
+        k3 = fcl(xa + 0.5 * h * k2, 0.5)
+        k4 = fcl(xa + h * k3, 1.0)
+        x[active] = xa + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out[active, k + 1] = x[active]
+    return out
+
+
+def simulation_rho(sys: System, sol: GridSolution, rho_final: float, opt: VerifierOptions,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Reist & Tedrake: shrink a large funnel until a whole round of rollouts from inside it ends
+    inside the end set."""
+    G = len(sol.t)
+    rho = np.full(G, opt.sim_rho_init)
+    rho[-1] = rho_final
+    for _ in range(opt.sim_rounds):
+        k0 = rng.integers(0, G - 1, size=opt.sim_samples)
+        X = np.empty((opt.sim_samples, sys.n))
+        for i, k in enumerate(k0):
+            X[i] = sol.x0[k] + ellipsoid_samples(sol.S[k], rho[k], 1, rng)[0]
+        paths = _rollout_branch(sys, sol, X, k0)
+        d = sys.wrap(paths - sol.x0[None])
+        V = np.einsum("bgi,gij,bgj->bg", d, sol.S, d)
+        ok = np.isfinite(V[:, -1]) & (V[:, -1] <= rho_final)
+        if ok.all():
+            return rho
+        bad = V[~ok]
+        # exclude every state of a failed rollout that lay inside the funnel
+        inside = np.where(np.isfinite(bad) & (bad <= rho[None]), bad, np.inf)
+        rho = np.minimum(rho, opt.shrink * inside.min(axis=0))
+        rho[-1] = rho_final
+    return rho
+
+
+def simulation_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: np.ndarray,
+                        opt: VerifierOptions, rng: np.random.Generator, dt: float = 0.01) -> float:
+    """Largest level such that every rollout started inside converges (falsification)."""
+    rho = opt.goal_rho_max
+    steps = int(opt.goal_horizon_s / dt)
+    for _ in range(opt.sim_rounds):
+        X = x0 + ellipsoid_samples(S, rho, opt.sim_samples, rng)
+        V0 = np.einsum("bi,ij,bj->b", X - x0, S, X - x0)
+        x = X.copy()
+        for _ in range(steps):
+            def fcl(xx):
+                return sys.f(xx, sys.saturate(u0 - sys.wrap(xx - x0) @ K.T))
+            k1 = fcl(x); k2 = fcl(x + 0.5 * dt * k1); k3 = fcl(x + 0.5 * dt * k2); k4 = fcl(x + dt * k3)
+            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        d = sys.wrap(x - x0)
+        Vf = np.einsum("bi,ij,bj->b", d, S, d)
+        # converged: ended well inside, at a small fraction of where it started
+        ok = np.isfinite(Vf) & (Vf <= 1e-3 * np.maximum(V0, 1e-9) + 1e-6)
+        if ok.all():
+            return float(rho)
+        rho = opt.shrink * float(V0[~ok].min())
+    return float(rho)

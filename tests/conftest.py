@@ -1,0 +1,28 @@
+import os
+
+import numpy as np
+import pytest
+
+from lqrtree.planner import build
+from lqrtree.systems import Pendulum
+
+
+@pytest.fixture(scope="session")
+def pendulum():
+    return Pendulum()
+
+
+@pytest.fixture(scope="session")
+def small_pendulum_tree(tmp_path_factory):
+    """A quickly grown pendulum tree (short MAXITER), shared by the policy, file and CLI tests."""
+    sys_ = Pendulum()
+    opts = sys_.build_options(max_iter=40, seed=3)
+    tree, rep = build(sys_, opts)
+    d = tmp_path_factory.mktemp("pend_tree")
+    tree.save(os.path.join(d, "tree.npz"))
+    return tree, rep, str(d)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)

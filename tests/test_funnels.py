@@ -1,0 +1,75 @@
+"""Funnels are tested the only way that matters: states inside them must reach the goal."""
+import numpy as np
+
+from lqrtree.control import lqr, tvlqr
+from lqrtree.funnel import ellipsoid_samples
+from lqrtree.planner import BuildOptions, goal_tree
+from lqrtree.simulation import simulate
+from lqrtree.trajopt import collocate
+from lqrtree.verification import VerifierOptions, _rollout_branch, sampling_rho, simulation_rho
+
+
+def _goal_hold_rate(sys_, tree, n, rng):
+    p = tree.pieces[0]
+    S, K, x0, u0, rho = p.sol.S[0], p.sol.K[0], p.sol.x0[0], p.sol.u0[0], p.rho[0]
+    X = x0 + ellipsoid_samples(S, rho, n, rng)
+    pol = lambda t, X: sys_.saturate(u0 - sys_.wrap(X - x0) @ K.T)
+    roll = simulate(sys_, pol, X, 6.0, 0.005)
+    d = sys_.wrap(roll.x[:, -1] - x0)
+    return np.mean(np.linalg.norm(d, axis=1) < 1e-2), rho
+
+
+def test_goal_region_of_attraction_sampling_is_sound(pendulum, rng):
+    tree = goal_tree(pendulum, BuildOptions(verifier="sampling"), rng)
+    rate, rho = _goal_hold_rate(pendulum, tree, 400, rng)
+    assert rho > 0.1
+    assert rate == 1.0
+
+
+def test_goal_region_of_attraction_simulation_is_sound(pendulum, rng):
+    tree = goal_tree(pendulum, BuildOptions(verifier="simulation"), rng)
+    rate, rho = _goal_hold_rate(pendulum, tree, 400, rng)
+    assert rho > 0.1
+    assert rate >= 0.995
+
+
+def _branch(pendulum):
+    res = collocate(pendulum, np.array([2.0, -3.0]), pendulum.x_goal)
+    assert res.success
+    K, S = lqr(pendulum, pendulum.x_goal, pendulum.u_goal)
+    return tvlqr(pendulum, res.trajectory, S)[0]
+
+
+def _end_in_set_rate(pendulum, sol, rho, rho_f, rng, n=300):
+    G = len(sol.t)
+    k0 = rng.integers(0, G - 1, size=n)
+    X = np.stack([sol.x0[k] + ellipsoid_samples(sol.S[k], rho[k], 1, rng)[0] for k in k0])
+    paths = _rollout_branch(pendulum, sol, X, k0)
+    d = pendulum.wrap(paths[:, -1] - sol.x0[-1])
+    Vf = np.einsum("bi,ij,bj->b", d, sol.S[-1], d)
+    return np.mean(Vf <= rho_f * (1 + 1e-6))
+
+
+def test_branch_funnel_sampling_verifier(pendulum, rng):
+    sol = _branch(pendulum)
+    rho_f = 1.0
+    rho = sampling_rho(pendulum, sol, rho_f, VerifierOptions(), rng)
+    assert rho[-1] == rho_f and np.all(rho > 0)
+    assert _end_in_set_rate(pendulum, sol, rho, rho_f, rng) >= 0.99
+
+
+def test_branch_funnel_simulation_verifier(pendulum, rng):
+    sol = _branch(pendulum)
+    rho_f = 1.0
+    rho = simulation_rho(pendulum, sol, rho_f, VerifierOptions(), rng)
+    assert rho[-1] == rho_f and np.all(rho > 0)
+    assert _end_in_set_rate(pendulum, sol, rho, rho_f, rng) >= 0.99
+
+
+def test_sampling_verifier_rejects_an_unstabilisable_branch(pendulum, rng):
+    # a controller with no authority cannot keep anything in a shrinking end set
+    sol = _branch(pendulum)
+    sol.K[:] = 0.0
+    rho = sampling_rho(pendulum, sol, 1e-3, VerifierOptions(), rng)
+    good = sampling_rho(pendulum, _branch(pendulum), 1e-3, VerifierOptions(), rng)
+    assert rho[0] < good[0]

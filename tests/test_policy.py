@@ -1,0 +1,71 @@
+"""The tree policy in closed loop."""
+import numpy as np
+
+from lqrtree.evaluation import evaluate, goal_success, rollouts
+from lqrtree.funnel import ellipsoid_samples
+from lqrtree.planner import build
+from lqrtree.policy import BatchPolicy
+
+
+def test_states_inside_funnels_reach_the_goal(small_pendulum_tree, rng):
+    tree, _, _ = small_pendulum_tree
+    X = []
+    for p in tree.pieces[1:]:
+        for k in rng.integers(0, len(p.sol.t), size=10):
+            X.append(p.sol.x0[k] + ellipsoid_samples(p.sol.S[k], p.rho[k], 1, rng)[0])
+    X = np.array(X)
+    assert all(tree.contains(x) for x in X)
+    ok = goal_success(tree, rollouts(tree, X))
+    assert ok.mean() >= 0.99
+
+
+def test_single_controller_agrees_with_batch(small_pendulum_tree, rng):
+    tree, _, _ = small_pendulum_tree
+    X = tree.system.eval_region.sample(rng, 5)
+    batch = BatchPolicy(tree)
+    batch.reset(len(X))
+    ub = batch(0.0, X)
+    ctrl = tree.controller()
+    for x, u in zip(X, ub):
+        ctrl.reset()
+        np.testing.assert_allclose(ctrl(0.0, x), u, atol=1e-12)
+
+
+def test_controller_runs_in_an_outside_loop(small_pendulum_tree):
+    # an outside simulator that only hands (t, x), at its own sample times
+    tree, _, _ = small_pendulum_tree
+    sys_ = tree.system
+    ctrl = tree.controller()
+    ctrl.reset()
+    x = tree.pieces[1].sol.x0[0].copy()
+    t, dt = 0.0, 0.003
+    for _ in range(int(12 / dt)):
+        u = ctrl(t, x)
+        x = x + dt * sys_.f(x, u)       # explicit Euler: not the integrator the tree was built with
+        t += dt
+    assert np.linalg.norm(sys_.wrap(x - sys_.x_goal)) < 0.05
+
+
+def test_root_only_is_the_goal_lqr(small_pendulum_tree):
+    tree, _, _ = small_pendulum_tree
+    root = tree.controller(root_only=True)
+    goal = tree.pieces[0]
+    x = np.array([np.pi + 0.05, -0.1])
+    u = root(0.0, x)
+    np.testing.assert_allclose(u, goal.sol.u0[0] - goal.sol.K[0] @ (x - goal.sol.x0[0]))
+
+
+def test_tree_beats_root_only(small_pendulum_tree):
+    tree, _, _ = small_pendulum_tree
+    res = evaluate(tree, 150, seed=5)
+    assert res["success_fraction"] > res["root_only_success_fraction"] + 0.2
+    assert res["in_funnel_success_fraction"] >= 0.98
+
+
+def test_same_seed_same_tree(pendulum):
+    a, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
+    b, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
+    fa, fb = a.flat(), b.flat()
+    assert len(a.pieces) == len(b.pieces) > 1
+    for k in ("x0", "S", "rho"):
+        np.testing.assert_array_equal(fa[k], fb[k])

@@ -1,0 +1,49 @@
+"""Direct collocation: feasible solutions satisfy the dynamics and the bounds; failures are results."""
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from lqrtree.trajopt import CollocationOptions, collocate
+
+
+def test_point_to_point_solution_is_dynamically_feasible(pendulum):
+    xs = np.array([2.5, 1.0])
+    res = collocate(pendulum, xs, pendulum.x_goal, rng=np.random.default_rng(0))
+    assert res.success, res.status
+    seg = res.trajectory.segments[0]
+    np.testing.assert_allclose(seg.x[0], xs, atol=1e-6)
+    np.testing.assert_allclose(seg.x[-1], pendulum.x_goal, atol=1e-6)
+    assert np.all(seg.u <= pendulum.u_max + 1e-6) and np.all(seg.u >= pendulum.u_min - 1e-6)
+    lo, hi = CollocationOptions().duration_bounds
+    assert lo - 1e-9 <= res.trajectory.duration <= hi + 1e-9
+    # integrate the true dynamics open loop with the first-order-hold input: lands near the end
+    sol = solve_ivp(lambda t, x: pendulum.f(x, seg(t)[1]), (seg.t0, seg.tf), xs, rtol=1e-10, atol=1e-10,
+                    dense_output=True)
+    xt = sol.y.T[-1]
+    # Hermite-Simpson is 4th order; with 21 knots the open-loop drift stays small
+    assert np.linalg.norm(pendulum.wrap(xt - pendulum.x_goal)) < 5e-2
+    # and the interpolant agrees with the integrated trajectory along the way
+    tq = np.linspace(seg.t0, seg.tf, 50)
+    err = np.max(np.abs(sol.sol(tq).T - seg(tq)[0]))
+    assert err < 5e-2
+
+
+def test_infeasible_problem_is_reported_not_raised(pendulum):
+    # one tenth of a second cannot reverse a 5 rad/s swing with 3 N m
+    opts = CollocationOptions(duration_bounds=(0.05, 0.1), fallback=False)
+    res = collocate(pendulum, np.array([0.0, 5.0]), pendulum.x_goal, options=opts)
+    assert not res.success
+    assert res.trajectory is None and res.status
+
+
+def test_timeout_is_a_failure(pendulum):
+    opts = CollocationOptions(timeout_s=1e-4)
+    res = collocate(pendulum, np.array([0.3, -4.0]), pendulum.x_goal, options=opts)
+    assert not res.success
+    assert "timed out" in res.status
+
+
+def test_ipopt_solves_too(pendulum):
+    opts = CollocationOptions(solver="ipopt", fallback=False)
+    res = collocate(pendulum, np.array([2.5, 1.0]), pendulum.x_goal, options=opts)
+    assert res.success, res.status
+    assert res.solver == "ipopt"
