@@ -35,6 +35,8 @@ class BuildOptions:
     verifier_options: ver.VerifierOptions = field(default_factory=ver.VerifierOptions)
     jump: str = "saltation"
     substeps: int = 4
+    #: False connects covered samples too (dense trees for benchmarks; not Alg. 2)
+    skip_covered: bool = True
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -166,17 +168,15 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         tree.meta["build_report"] = rep.to_json()
         checkpoint(tree, rep)
     last_ck = time.perf_counter()
-    pool = None
+    from .parallel import make_executor
+    pool = make_executor(opts.workers)
     try:
-        if opts.workers > 1:
-            from concurrent.futures import ProcessPoolExecutor
-            pool = ProcessPoolExecutor(max_workers=opts.workers)
         while streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes:
             batch = []
             while len(batch) < opts.workers and rep.samples < opts.max_samples:
                 x_s = sys.sample_region.sample(rng)
                 rep.samples += 1
-                if tree.contains(x_s):
+                if opts.skip_covered and tree.contains(x_s):
                     rep.samples_inside += 1
                     streak += 1
                     if streak >= opts.max_iter:
@@ -186,16 +186,12 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             if not batch:
                 continue
             snap = _snapshot(tree)
-            if pool is None:
-                results = [extend(sys, *snap, x_s, sd, opts) for x_s, sd in batch]
-            else:
-                futs = [pool.submit(extend, sys, *snap, x_s, sd, opts) for x_s, sd in batch]
-                results = [f.result() for f in futs]
+            results = pool.map(extend, [(sys, *snap, x_s, sd, opts) for x_s, sd in batch])
             for (x_s, _), ext in zip(batch, results):
                 for k, v in ext.timings.items():
                     rep.time_breakdown_s[k] += v
                 # a branch planned against the snapshot is still valid: the tree only grows
-                if ext.success and not tree.contains(x_s):
+                if ext.success and not (opts.skip_covered and tree.contains(x_s)):
                     tree.add_node(ext.sols, ext.rhos, ext.parent_row)
                     streak = 0
                 elif ext.success:
@@ -218,8 +214,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     except KeyboardInterrupt:
         rep.interrupted = True
     finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+        pool.close()
     rep.nodes = tree.n_nodes
     _finish(rep, t_start)
     tree.meta["build_report"] = rep.to_json()

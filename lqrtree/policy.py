@@ -121,19 +121,78 @@ class BatchPolicy:
 
 
 class TreeController:
-    """``ctrl(t, x) -> u`` for one closed loop (SPEC §4); ``reset()`` forgets the funnel in use."""
+    """``ctrl(t, x) -> u`` for one closed loop (SPEC §4); ``reset()`` forgets the funnel in use.
+
+    Same decisions as :class:`BatchPolicy` (whose look-up it uses on entry and after leaving a
+    funnel), but the per-call path works on one piece's rows with scalar arithmetic, because numpy's
+    per-call overhead dominates for a single state.
+    """
 
     def __init__(self, tree: Tree, root_only: bool = False):
-        self._batch = BatchPolicy(tree, root_only=root_only)
-        self._batch.reset(1)
+        self._b = BatchPolicy(tree, root_only=root_only)
+        self._wrap = np.nonzero(tree.system.wrap_mask)[0]
+        self._umin, self._umax = tree.system.u_min, tree.system.u_max
+        self.reset()
 
     def reset(self) -> None:
-        self._batch.reset(1)
+        self._p = -1
+        self._offset = 0.0
+
+    def _enter(self, t: float, x: np.ndarray) -> None:
+        b = self._b
+        r = int(b.lookup(x[None])[0])
+        self._p = int(b.fl["piece"][r])
+        self._offset = float(b.fl["t"][r]) - t
+
+    def _rows(self, t: float, x: np.ndarray):
+        b, fl = self._b, self._b.fl
+        p = self._p
+        tau = t + self._offset
+        if not b.stationary[p]:
+            for _ in range(8):
+                if tau <= b.tf[p]:
+                    break
+                self._offset = b.next_t[p] + (tau - b.tf[p]) - t
+                p = self._p = int(b.next_piece[p])
+                tau = t + self._offset
+                if b.stationary[p]:
+                    break
+        G = b.G[p]
+        if G > 1:
+            g = (tau - b.t0[p]) / b.h[p]
+            g0 = min(max(int(g), 0), G - 2)
+            a = min(max(g - g0, 0.0), 1.0)
+        else:
+            g0, a = 0, 0.0
+        i0 = int(fl["offsets"][p]) + g0
+        i1 = i0 + 1 if G > 1 else i0
+        x0 = fl["x0"][i0] + a * (fl["x0"][i1] - fl["x0"][i0])
+        d = x - x0
+        for k in self._wrap:
+            d[k] = (d[k] + np.pi) % (2 * np.pi) - np.pi
+        return i0, i1, a, d
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        return self._batch(t, np.asarray(x, float)[None])[0]
+        x = np.asarray(x, dtype=float)
+        t = float(t)
+        if self._p < 0:
+            self._enter(t, x)
+        fl = self._b.fl
+        i0, i1, a, d = self._rows(t, x)
+        rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
+        if d @ fl["S"][i0] @ d > rho:
+            # pushed out of the funnel being tracked: take another one if it holds the state
+            r = int(self._b.lookup(x[None])[0])
+            dn = self._b.sys.wrap(x - fl["x0"][r])
+            if dn @ fl["S"][r] @ dn <= fl["rho"][r]:
+                self._p = int(fl["piece"][r])
+                self._offset = float(fl["t"][r]) - t
+                i0, i1, a, d = self._rows(t, x)
+        u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
+        K = fl["K"][i0] + a * (fl["K"][i1] - fl["K"][i0])
+        return np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
 
     @property
     def piece(self) -> int:
         """Index of the piece being tracked (-1 before the first call)."""
-        return int(self._batch.piece[0])
+        return self._p

@@ -20,15 +20,20 @@ def test_states_inside_funnels_reach_the_goal(small_pendulum_tree, rng):
 
 
 def test_single_controller_agrees_with_batch(small_pendulum_tree, rng):
+    # the fast single-state path and the vectorised policy make the same decisions all along
     tree, _, _ = small_pendulum_tree
-    X = tree.system.eval_region.sample(rng, 5)
+    sys_ = tree.system
+    X = sys_.eval_region.sample(rng, 6)
     batch = BatchPolicy(tree)
     batch.reset(len(X))
-    ub = batch(0.0, X)
-    ctrl = tree.controller()
-    for x, u in zip(X, ub):
-        ctrl.reset()
-        np.testing.assert_allclose(ctrl(0.0, x), u, atol=1e-12)
+    ctrls = [tree.controller() for _ in X]
+    xb = X.copy()
+    for k in range(400):
+        t = 0.01 * k
+        ub = batch(t, xb)
+        us = np.array([c(t, x) for c, x in zip(ctrls, xb)])
+        np.testing.assert_allclose(us, ub, atol=1e-9)
+        xb = xb + 0.01 * sys_.f(xb, ub)
 
 
 def test_controller_runs_in_an_outside_loop(small_pendulum_tree):

@@ -1,0 +1,110 @@
+"""The force-limited cart-pole with the parameters of Drake's ``cart_pole.sdf``.
+
+The sdf (``drake/examples/multibody/cart_pole/cart_pole.sdf``) has a 10 kg cart on a frictionless
+prismatic joint along world x and a 1 kg point mass on a massless pole of length 0.5 m; neither joint
+has damping, limits or friction, and gravity is 9.81 m/s^2.  The pole pin's axis is -y, so its joint
+angle (``PolePin_q``) is our theta exactly: theta = 0 hanging down, and the pole's mass sits at
+``(x + l sin(theta), -l cos(theta))``.
+
+Equations of motion (Lagrange, as Tedrake's Underactuated Robotics):
+
+    (m_c + m_p) xdd + m_p l cos(th) thdd - m_p l thd^2 sin(th) = f
+    m_p l cos(th) xdd + m_p l^2 thdd + m_p g l sin(th)          = 0
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Box, System
+
+
+class CartPole(System):
+    """x = [x, theta, xdot, thetadot], theta = 0 hanging down; goal upright at the origin.
+
+    Parameters
+    ----------
+    force_limit:
+        symmetric bound on the cart force, u in [-force_limit, force_limit] N (default 30 N: enough
+        to swing up from rest in a few pumps while keeping the problem genuinely underactuated).
+    Q, R:
+        LQR weights (defaults diag(10, 10, 1, 1) and [[1]]).
+    sample_region, eval_region:
+        boxes over [x, theta, xdot, thetadot]; default [-1, 1] m x [-pi, pi] x [-2, 2] m/s x
+        [-4, 4] rad/s for both (theta wrapped).
+    """
+
+    name = "cart-pole"
+    n, m = 4, 1
+    state_names = ("x", "theta", "xdot", "thetadot")
+    input_names = ("f",)
+
+    def __init__(self, mass_cart: float = 10.0, mass_pole: float = 1.0, length: float = 0.5,
+                 gravity: float = 9.81, force_limit: float = 30.0,
+                 Q: np.ndarray | None = None, R: np.ndarray | None = None,
+                 sample_region: Box | None = None, eval_region: Box | None = None):
+        self.mass_cart, self.mass_pole = float(mass_cart), float(mass_pole)
+        self.length, self.gravity = float(length), float(gravity)
+        self.force_limit = float(force_limit)
+        self.wrap_mask = np.array([False, True, False, False])
+        self.u_min = np.array([-self.force_limit])
+        self.u_max = np.array([self.force_limit])
+        self.Q = np.diag([10.0, 10.0, 1.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
+        self.R = np.array([[1.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
+        default_box = Box(np.array([-1.0, -np.pi, -2.0, -4.0]), np.array([1.0, np.pi, 2.0, 4.0]))
+        self.sample_region = default_box if sample_region is None else sample_region
+        self.eval_region = self.sample_region if eval_region is None else eval_region
+        self.x_goal = np.array([0.0, np.pi, 0.0, 0.0])
+        self.u_goal = np.array([0.0])
+
+    def f(self, x, u):
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        mc, mp, l, g = self.mass_cart, self.mass_pole, self.length, self.gravity
+        th, xd, thd = x[..., 1], x[..., 2], x[..., 3]
+        F = u[..., 0]
+        s, c = np.sin(th), np.cos(th)
+        D = mc + mp * s * s
+        xdd = (F + mp * s * (l * thd * thd + g * c)) / D
+        thdd = (-F * c - mp * l * thd * thd * c * s - (mc + mp) * g * s) / (l * D)
+        return np.stack(np.broadcast_arrays(xd, thd, xdd, thdd), axis=-1)
+
+    def jacobians(self, x, u):
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        mc, mp, l, g = self.mass_cart, self.mass_pole, self.length, self.gravity
+        th, thd = x[..., 1], x[..., 3]
+        F = u[..., 0]
+        s, c = np.sin(th), np.cos(th)
+        D = mc + mp * s * s
+        dD = 2.0 * mp * s * c
+        N1 = F + mp * l * thd * thd * s + mp * g * s * c
+        N2 = -F * c - mp * l * thd * thd * c * s - (mc + mp) * g * s
+        dN1_dth = mp * l * thd * thd * c + mp * g * (c * c - s * s)
+        dN2_dth = F * s - mp * l * thd * thd * (c * c - s * s) - (mc + mp) * g * c
+        A = np.zeros(batch + (4, 4))
+        A[..., 0, 2] = 1.0
+        A[..., 1, 3] = 1.0
+        A[..., 2, 1] = (dN1_dth * D - N1 * dD) / (D * D)
+        A[..., 2, 3] = 2.0 * mp * l * thd * s / D
+        A[..., 3, 1] = (dN2_dth * D - N2 * dD) / (l * D * D)
+        A[..., 3, 3] = -2.0 * mp * thd * c * s / D
+        B = np.zeros(batch + (4, 1))
+        B[..., 2, 0] = 1.0 / D
+        B[..., 3, 0] = -c / (l * D)
+        return A, B
+
+    def pole_position(self, x):
+        """Cartesian (x, z) of the pole's point mass, for animation."""
+        x = np.asarray(x, dtype=float)
+        return np.stack([x[..., 0] + self.length * np.sin(x[..., 1]),
+                         -self.length * np.cos(x[..., 1])], axis=-1)
+
+    def energy(self, x):
+        """Total mechanical energy (potential zero at the pivot height)."""
+        x = np.asarray(x, dtype=float)
+        mc, mp, l, g = self.mass_cart, self.mass_pole, self.length, self.gravity
+        th, xd, thd = x[..., 1], x[..., 2], x[..., 3]
+        vpx = xd + l * thd * np.cos(th)
+        vpz = l * thd * np.sin(th)
+        return 0.5 * mc * xd**2 + 0.5 * mp * (vpx**2 + vpz**2) - mp * g * l * np.cos(th)

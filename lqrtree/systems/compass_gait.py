@@ -1,0 +1,281 @@
+"""The actuated compass-gait walker (hybrid), matching pydrake's ``examples.CompassGait``.
+
+State, in the paper's order, ``x = [th_sw, th_st, thd_sw, thd_st]`` (swing leg, stance leg).
+Angles are absolute, measured from the world vertical, each being the angle of the leg's
+foot-to-hip vector, positive clockwise when looking with +x to the right and +z up, i.e. positive
+puts the hip ahead (+x) of that leg's foot.  These are exactly the signs of pydrake's
+``CompassGait`` (whose continuous state is ordered ``[stance, swing, stancedot, swingdot]``):
+
+    hip       = toe_stance + l (sin th_st, cos th_st)
+    foot_swing = hip       - l (sin th_sw, cos th_sw)
+
+The walker walks towards +x: during a step th_st goes from negative to positive and the swing
+leg swings ahead, th_sw < 0.  Drake's ``FootCollision`` witness is
+``max(2 slope - th_st - th_sw, th_sw - th_st)``; here the guard is its smooth part,
+
+    guard(x) = 2 slope - th_st - th_sw        (= -(th_sw + th_st) on flat ground),
+
+(positive while the swing foot, in front, is above the ground) and the ``th_sw - th_st`` part
+becomes :meth:`CompassGait.guard_active` (``th_sw < th_st``: the swing leg is in front), which
+excludes the inevitable mid-stance foot scuff of equal-length legs (legs together) and the
+trailing foot behind the hip.
+
+Continuous dynamics ``M(q) qdd + C(q, qd) qd + G(q) = B u`` with ``q = [th_sw, th_st]``:
+
+    M = [[m b^2,            -m l b cos(th_st - th_sw)],
+         [-m l b cos(.),    m_h l^2 + m (l^2 + a^2)]]
+    C qd = [ m l b sin(th_st - th_sw) thd_st^2,
+            -m l b sin(th_st - th_sw) thd_sw^2]
+    G = [ m b g sin(th_sw), -(m_h l + m (a + l)) g sin(th_st)]
+    B = [+1, -1]
+
+The paper prints C21 = +m l b sin(th_2 - th_1) thd_1; a Lagrangian derivation (and Drake's
+``DynamicsBiasTerm``) give the minus sign used here.  Here a = l - b is the distance from the foot
+to the leg's point mass and b the distance from the hip to it (Drake's ``center_of_mass_leg``).
+
+Collision (plastic impact at the swing toe, the old stance toe lifting off): the angles swap and
+the rates follow from conservation of angular momentum of the whole walker about the new stance
+toe and of the old stance (new swing) leg about the hip, ``T+ [thd_sw+, thd_st+] = T- [thd_sw-,
+thd_st-]`` with ``c = cos(th_sw - th_st)`` (valid for any angles, as Drake's floating-base
+projection, to which it is algebraically identical):
+
+    T+ = [[m b (b - l c), m l (l - b c) + m a^2 + m_h l^2],
+          [m b^2,         -m b l c]]
+    T- = [[-m a b, -m a b + (m_h l^2 + 2 m l a) c],
+          [0,      -m a b]]
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from .base import Box, System
+
+#: permutation between our order [sw, st, swd, std] and Drake's [st, sw, std, swd] (self-inverse)
+_DRAKE_PERM = np.array([1, 0, 3, 2])
+
+
+class CompassGait(System):
+    """Hybrid compass-gait walker on a (default flat) slope; goal: its walking limit cycle.
+
+    Parameters
+    ----------
+    mass_hip, mass_leg, a, b, gravity, slope:
+        the paper's m_h = 10 kg, m = 5 kg, a = b = 0.5 m (leg length l = a + b = 1 m),
+        g = 9.8 m/s^2, slope 0 rad (flat ground; positive slope = downhill towards +x as Drake).
+    torque_limit:
+        hip torque bound, u in [-torque_limit, torque_limit] N m (default 20 N m).
+    Q, R:
+        TVLQR weights (defaults diag(10, 10, 1, 1) and [[15]], the paper's).
+    sample_region, eval_region:
+        placeholder default: the box +-(0.5, 0.5, 2.5, 2.5) (rad, rad/s) around the origin; to be
+        refined around the limit cycle.
+    """
+
+    name = "compass-gait"
+    n, m = 4, 1
+    state_names = ("theta_swing", "theta_stance", "thetadot_swing", "thetadot_stance")
+    input_names = ("tau_hip",)
+    hybrid = True
+    guard_direction = -1
+
+    def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
+                 b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,
+                 torque_limit: float = 20.0, Q: np.ndarray | None = None,
+                 R: np.ndarray | None = None, sample_region: Box | None = None,
+                 eval_region: Box | None = None):
+        self.mass_hip, self.mass_leg = float(mass_hip), float(mass_leg)
+        self.a, self.b = float(a), float(b)
+        self.l = self.a + self.b
+        self.gravity, self.slope = float(gravity), float(slope)
+        self.torque_limit = float(torque_limit)
+        self.wrap_mask = np.zeros(4, dtype=bool)
+        self.u_min = np.array([-self.torque_limit])
+        self.u_max = np.array([self.torque_limit])
+        self.Q = np.diag([10.0, 10.0, 1.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
+        self.R = np.array([[15.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
+        half = np.array([0.5, 0.5, 2.5, 2.5])
+        default_box = Box(-half, half)
+        self.sample_region = default_box if sample_region is None else sample_region
+        self.eval_region = self.sample_region if eval_region is None else eval_region
+        self.x_goal = None
+        self.u_goal = None
+        self.B_in = np.array([1.0, -1.0])
+
+    # ---- continuous dynamics -------------------------------------------------------------
+    def _terms(self, x, u):
+        """Shared pieces of f and its Jacobians (batch arrays)."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        m, mh, a, b, l, g = self.mass_leg, self.mass_hip, self.a, self.b, self.l, self.gravity
+        q1, q2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        tau = u[..., 0]
+        s, c = np.sin(q2 - q1), np.cos(q2 - q1)
+        I1, I2, K = m * b * b, mh * l * l + m * (l * l + a * a), mh * l + m * (a + l)
+        mlb = m * l * b
+        M12 = -mlb * c
+        D = I1 * I2 - M12 * M12
+        # M^-1 = [[I2, -M12], [-M12, I1]] / D
+        r1 = tau - mlb * v2 * v2 * s - m * b * g * np.sin(q1)
+        r2 = -tau + mlb * v1 * v1 * s + K * g * np.sin(q2)
+        acc1 = (I2 * r1 - M12 * r2) / D
+        acc2 = (-M12 * r1 + I1 * r2) / D
+        return SimpleNamespace(**{k: v for k, v in locals().items() if k != "self"})
+
+    def f(self, x, u):
+        t = self._terms(x, u)
+        return np.stack(np.broadcast_arrays(t.v1, t.v2, t.acc1, t.acc2), axis=-1)
+
+    def jacobians(self, x, u):
+        # d(M^-1 r) = M^-1 (dr - dM M^-1 r): differentiate r and M, reuse the accelerations.
+        t = self._terms(x, u)
+        batch = np.broadcast_shapes(t.x.shape[:-1], t.u.shape[:-1])
+        m, b, g, K, mlb = t.m, t.b, t.g, t.K, t.mlb
+        I1, I2, M12, D = t.I1, t.I2, t.M12, t.D
+        q1, q2, v1, v2, s, c = t.q1, t.q2, t.v1, t.v2, t.s, t.c
+        acc1, acc2 = t.acc1, t.acc2
+        # dM12/dq1 = -mlb * dc/dq1 = -mlb * s ; dM12/dq2 = +mlb * s
+        dM12 = (-mlb * s, mlb * s)
+        dr1 = (mlb * v2 * v2 * c - m * b * g * np.cos(q1), -mlb * v2 * v2 * c)
+        dr2 = (-mlb * v1 * v1 * c, mlb * v1 * v1 * c + K * g * np.cos(q2))
+        A = np.zeros(batch + (4, 4))
+        A[..., 0, 2] = 1.0
+        A[..., 1, 3] = 1.0
+        for j in range(2):
+            w1 = dr1[j] - dM12[j] * acc2
+            w2 = dr2[j] - dM12[j] * acc1
+            A[..., 2, j] = (I2 * w1 - M12 * w2) / D
+            A[..., 3, j] = (-M12 * w1 + I1 * w2) / D
+        # velocity columns: dr1/dv2 = -2 mlb v2 s, dr2/dv1 = 2 mlb v1 s
+        dr2_dv1 = 2.0 * mlb * v1 * s
+        dr1_dv2 = -2.0 * mlb * v2 * s
+        A[..., 2, 2] = -M12 * dr2_dv1 / D
+        A[..., 3, 2] = I1 * dr2_dv1 / D
+        A[..., 2, 3] = I2 * dr1_dv2 / D
+        A[..., 3, 3] = -M12 * dr1_dv2 / D
+        Bm = np.zeros(batch + (4, 1))
+        Bm[..., 2, 0] = (I2 * 1.0 - M12 * (-1.0)) / D
+        Bm[..., 3, 0] = (-M12 * 1.0 + I1 * (-1.0)) / D
+        return A, Bm
+
+    def mass_matrix(self, x):
+        """M(q), shape (..., 2, 2), order [swing, stance]."""
+        x = np.asarray(x, dtype=float)
+        m, mh, a, b, l = self.mass_leg, self.mass_hip, self.a, self.b, self.l
+        c = np.cos(x[..., 1] - x[..., 0])
+        M = np.empty(x.shape[:-1] + (2, 2))
+        M[..., 0, 0] = m * b * b
+        M[..., 0, 1] = M[..., 1, 0] = -m * l * b * c
+        M[..., 1, 1] = mh * l * l + m * (l * l + a * a)
+        return M
+
+    def kinetic_energy(self, x):
+        """Kinetic energy with the stance toe at rest (as Drake's CalcKineticEnergy)."""
+        x = np.asarray(x, dtype=float)
+        v = x[..., 2:]
+        return 0.5 * np.einsum("...i,...ij,...j->...", v, self.mass_matrix(x), v)
+
+    def potential_energy(self, x):
+        """Potential energy relative to the stance toe (Drake's, with its toe position at 0)."""
+        x = np.asarray(x, dtype=float)
+        m, mh, a, b, l, g = self.mass_leg, self.mass_hip, self.a, self.b, self.l, self.gravity
+        sw, st = x[..., 0], x[..., 1]
+        y_hip = l * np.cos(st)
+        return m * g * a * np.cos(st) + mh * g * y_hip + m * g * (y_hip - b * np.cos(sw))
+
+    # ---- hybrid parts --------------------------------------------------------------------------
+    def guard(self, x):
+        """Swing-foot clearance angle (Drake's collision term); zero at heel strike."""
+        x = np.asarray(x, dtype=float)
+        return 2.0 * self.slope - x[..., 1] - x[..., 0]
+
+    def guard_gradient(self, x):
+        x = np.asarray(x, dtype=float)
+        return np.broadcast_to(np.array([-1.0, -1.0, 0.0, 0.0]), x.shape).copy()
+
+    def guard_active(self, x):
+        """Only a swing leg in front (th_sw < th_st) strikes; this excludes the foot scuff."""
+        x = np.asarray(x, dtype=float)
+        return x[..., 0] < x[..., 1]
+
+    def _velocity_map(self, c):
+        """W(c) = (T+)^-1 T- and dW/dc, shapes (..., 2, 2); rows [swd+, std+], cols [swd-, std-]."""
+        m, mh, a, b, l = self.mass_leg, self.mass_hip, self.a, self.b, self.l
+        c = np.asarray(c, dtype=float)
+        one, zero = np.ones_like(c), np.zeros_like(c)
+        Tp = np.stack([np.stack([m * b * (b - l * c), m * l * (l - b * c) + m * a * a + mh * l * l],
+                                axis=-1),
+                       np.stack([m * b * b * one, -m * b * l * c], axis=-1)], axis=-2)
+        Tm = np.stack([np.stack([-m * a * b * one, -m * a * b + (mh * l * l + 2 * m * l * a) * c],
+                                axis=-1),
+                       np.stack([zero, -m * a * b * one], axis=-1)], axis=-2)
+        dTp = np.stack([np.stack([-m * b * l * one, -m * l * b * one], axis=-1),
+                        np.stack([zero, -m * b * l * one], axis=-1)], axis=-2)
+        dTm = np.stack([np.stack([zero, (mh * l * l + 2 * m * l * a) * one], axis=-1),
+                        np.stack([zero, zero], axis=-1)], axis=-2)
+        det = Tp[..., 0, 0] * Tp[..., 1, 1] - Tp[..., 0, 1] * Tp[..., 1, 0]
+        adj = np.stack([np.stack([Tp[..., 1, 1], -Tp[..., 0, 1]], axis=-1),
+                        np.stack([-Tp[..., 1, 0], Tp[..., 0, 0]], axis=-1)], axis=-2)
+        Tp_inv = adj / det[..., None, None]
+        W = Tp_inv @ Tm
+        dW = Tp_inv @ (dTm - dTp @ W)
+        return W, dW
+
+    def reset(self, x):
+        """Heel-strike map: swap the legs' angles, velocities by angular-momentum conservation."""
+        x = np.asarray(x, dtype=float)
+        sw, st = x[..., 0], x[..., 1]
+        W, _ = self._velocity_map(np.cos(sw - st))
+        v_plus = np.einsum("...ij,...j->...i", W, x[..., 2:])
+        return np.concatenate([np.stack([st, sw], axis=-1), v_plus], axis=-1)
+
+    def reset_jacobian(self, x):
+        x = np.asarray(x, dtype=float)
+        sw, st = x[..., 0], x[..., 1]
+        W, dW = self._velocity_map(np.cos(sw - st))
+        dWv = np.einsum("...ij,...j->...i", dW, x[..., 2:])
+        sgam = np.sin(sw - st)          # dc/dsw = -sgam, dc/dst = +sgam
+        Jr = np.zeros(x.shape[:-1] + (4, 4))
+        Jr[..., 0, 1] = 1.0
+        Jr[..., 1, 0] = 1.0
+        Jr[..., 2:, 0] = -dWv * sgam[..., None]
+        Jr[..., 2:, 1] = dWv * sgam[..., None]
+        Jr[..., 2:, 2:] = W
+        return Jr
+
+    def fallen(self, x):
+        """A leg past horizontal relative to the ground (|th - slope| >= pi/2): the hip is at or
+        below ground level (stance) or the swing leg has flailed out; neither is recoverable
+        walking.  (Legs crossing with the stance leg already past vertical drive the swing foot into
+        the ground in front without a guard crossing; that case is not flagged here.)"""
+        x = np.asarray(x, dtype=float)
+        return (np.abs(x[..., 0] - self.slope) >= np.pi / 2) | \
+               (np.abs(x[..., 1] - self.slope) >= np.pi / 2)
+
+    # ---- geometry and Drake interop -----------------------------------------------------------
+    def hip_height(self, x):
+        """Hip height above the stance toe along world z."""
+        x = np.asarray(x, dtype=float)
+        return self.l * np.cos(x[..., 1])
+
+    def hip_position(self, x):
+        """Hip (x, z) relative to the stance toe."""
+        x = np.asarray(x, dtype=float)
+        return self.l * np.stack([np.sin(x[..., 1]), np.cos(x[..., 1])], axis=-1)
+
+    def foot_positions(self, x):
+        """Swing toe (x, z) relative to the stance toe, world axes; +x is forward."""
+        x = np.asarray(x, dtype=float)
+        sw, st = x[..., 0], x[..., 1]
+        return self.l * np.stack([np.sin(st) - np.sin(sw), np.cos(st) - np.cos(sw)], axis=-1)
+
+    @staticmethod
+    def to_drake_state(x):
+        """[sw, st, swd, std] -> pydrake CompassGait's [stance, swing, stancedot, swingdot]."""
+        return np.asarray(x, dtype=float)[..., _DRAKE_PERM]
+
+    @staticmethod
+    def from_drake_state(xd):
+        """pydrake CompassGait's [stance, swing, stancedot, swingdot] -> [sw, st, swd, std]."""
+        return np.asarray(xd, dtype=float)[..., _DRAKE_PERM]
