@@ -76,9 +76,11 @@ def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None
     return GridSolution(t, x_all[:G], u_all[:G], seg.derivative(t), S, Sdot, K)
 
 
-def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str = "saltation") -> np.ndarray:
+def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str = "saltation",
+                u_plus: np.ndarray | None = None) -> np.ndarray:
     """Linearisation of an impact: ``"reset"`` is the paper's A_cd = dCD/dx; ``"saltation"`` adds
-    the terms from the impact time moving with the state (the saltation matrix)."""
+    the terms from the impact time moving with the state (the saltation matrix
+    Xi = A_cd + (f+ - A_cd f-) dg' / (dg . f-), with f+ under the post-impact input)."""
     Acd = sys.reset_jacobian(x_minus)
     if kind == "reset":
         return Acd
@@ -86,7 +88,7 @@ def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str
         raise ValueError(f"unknown jump linearisation {kind!r}")
     f_minus = sys.f(x_minus, u_minus)
     x_plus = sys.reset(x_minus)
-    f_plus = sys.f(x_plus, u_minus)
+    f_plus = sys.f(x_plus, u_minus if u_plus is None else u_plus)
     dg = sys.guard_gradient(x_minus)
     return Acd + np.outer(f_plus - Acd @ f_minus, dg) / float(dg @ f_minus)
 
@@ -102,7 +104,7 @@ def tvlqr(sys: System, traj: Trajectory, S_final: np.ndarray, Q=None, R=None, su
         sols.append(sol)
         if i > 0:
             prev = traj.segments[i - 1]
-            J = jump_matrix(sys, prev.x[-1], prev.u[-1], jump)
+            J = jump_matrix(sys, prev.x[-1], prev.u[-1], jump, u_plus=seg.u[0])
             S_end = J.T @ sol.S[0] @ J
             S_end = 0.5 * (S_end + S_end.T)
     return sols[::-1]

@@ -8,6 +8,8 @@ which keeps a build reproducible for a given seed and number of workers.
 """
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from dataclasses import dataclass, field, asdict
 
@@ -19,6 +21,10 @@ from .systems import System, get_system
 from .trajopt import CollocationOptions, collocate
 from .tree import Piece, Tree
 from . import verification as ver
+
+
+#: set by the first Ctrl-C of a build: solves end early and the build stops with its tree
+_STOP = threading.Event()
 
 
 @dataclass
@@ -101,7 +107,7 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     target = x0[j]
     start = target + sys.wrap(x_s - target)
     t = time.perf_counter()
-    res = collocate(sys, start, target, options=opts.collocation, rng=rng)
+    res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=_STOP.is_set)
     tm["trajopt"] = time.perf_counter() - t
     if not res.success:
         return Extension(False, f"collocation failed ({res.status})", timings=tm)
@@ -170,8 +176,17 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     last_ck = time.perf_counter()
     from .parallel import make_executor
     pool = make_executor(opts.workers)
+    _STOP.clear()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        def on_sigint(signum, frame):
+            if _STOP.is_set():           # a second Ctrl-C: stop right now
+                raise KeyboardInterrupt
+            _STOP.set()
+        previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        while streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes:
+        while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
+               and not _STOP.is_set()):
             batch = []
             while len(batch) < opts.workers and rep.samples < opts.max_samples:
                 x_s = sys.sample_region.sample(rng)
@@ -187,6 +202,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
                 continue
             snap = _snapshot(tree)
             results = pool.map(extend, [(sys, *snap, x_s, sd, opts) for x_s, sd in batch])
+            if _STOP.is_set():
+                break                    # the batch was cut short: its results do not count
             for (x_s, _), ext in zip(batch, results):
                 for k, v in ext.timings.items():
                     rep.time_breakdown_s[k] += v
@@ -215,6 +232,12 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         rep.interrupted = True
     finally:
         pool.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    if _STOP.is_set():
+        rep.interrupted = True
+        rep.converged = False
+        _STOP.clear()
     rep.nodes = tree.n_nodes
     _finish(rep, t_start)
     tree.meta["build_report"] = rep.to_json()

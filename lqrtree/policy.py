@@ -15,7 +15,8 @@ from .tree import Tree
 class BatchPolicy:
     """Vectorised tree policy over B closed loops."""
 
-    def __init__(self, tree: Tree, root_only: bool = False):
+    def __init__(self, tree: Tree, root_only: bool = False, relookup: bool = True):
+        self.relookup = relookup
         self.tree = tree
         self.sys = tree.system
         fl = tree.flat()
@@ -29,6 +30,9 @@ class BatchPolicy:
         self.next_t = np.array([tree.pieces[p.next_piece].sol.t[p.next_index] if p.next_piece >= 0 else 0.0
                                 for p in tree.pieces])
         self.stationary = np.array([p.stationary for p in tree.pieces])
+        # pieces that end in an impact hand over when the impact is seen, not on the clock
+        self.impact = np.array([p.impact for p in tree.pieces])
+        self.hybrid = bool(self.sys.hybrid)
         allowed = np.ones(len(fl["rho"]), dtype=bool)
         if root_only:
             allowed = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
@@ -41,6 +45,7 @@ class BatchPolicy:
     def reset(self, batch: int = 1) -> None:
         self.piece = np.full(batch, -1)
         self.offset = np.zeros(batch)
+        self.x_prev = np.full((batch, self.sys.n), np.nan)
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
@@ -60,6 +65,11 @@ class BatchPolicy:
             best_out = np.argmin(ratio, axis=1)
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
         return out
+
+    def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
+        """Start each closed loop on the given flat rows (instead of looking the state up)."""
+        self.piece = self.fl["piece"][rows].copy()
+        self.offset = self.fl["t"][rows] - t
 
     def _enter(self, which: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
         r = self.lookup(X[which])
@@ -81,12 +91,24 @@ class BatchPolicy:
         X = np.atleast_2d(np.asarray(X, float))
         t = np.broadcast_to(np.asarray(t, float), (len(X),)).copy()
         new = self.piece < 0
+        if self.hybrid and not new.all():
+            # an impact seen in the state stream: the expected one starts the next piece at its
+            # start (early or late alike); an unexpected one means looking the state up again
+            hit = ~new & self.sys.impact_detected(self.x_prev, X)
+            if hit.any():
+                expected = hit & self.impact[self.piece]
+                p = self.piece[expected]
+                self.offset[expected] = self.t0[self.next_piece[p]] - t[expected]
+                self.piece[expected] = self.next_piece[p]
+                new = new | (hit & ~expected)
+        if self.hybrid:
+            self.x_prev = X.copy()
         if new.any():
             self._enter(new, t, X)
         # hand over to the next piece at the end of the current one (possibly several)
         for _ in range(8):
             tau = t + self.offset
-            done = (~self.stationary[self.piece]) & (tau > self.tf[self.piece])
+            done = ~(self.stationary | self.impact)[self.piece] & (tau > self.tf[self.piece])
             if not done.any():
                 break
             p = self.piece[done]
@@ -101,7 +123,7 @@ class BatchPolicy:
         S = fl["S"][i0]
         rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
         outside = np.einsum("bi,bij,bj->b", d, S, d) > rho
-        if outside.any():
+        if self.relookup and outside.any():
             # left the current funnel (noise, a push): switch if another funnel holds the state
             r = self.lookup(X[outside])
             d_new = self.sys.wrap(X[outside] - fl["x0"][r])
@@ -137,6 +159,7 @@ class TreeController:
     def reset(self) -> None:
         self._p = -1
         self._offset = 0.0
+        self._x_prev = None
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
@@ -148,14 +171,14 @@ class TreeController:
         b, fl = self._b, self._b.fl
         p = self._p
         tau = t + self._offset
-        if not b.stationary[p]:
+        if not (b.stationary[p] or b.impact[p]):
             for _ in range(8):
                 if tau <= b.tf[p]:
                     break
                 self._offset = b.next_t[p] + (tau - b.tf[p]) - t
                 p = self._p = int(b.next_piece[p])
                 tau = t + self._offset
-                if b.stationary[p]:
+                if b.stationary[p] or b.impact[p]:
                     break
         G = b.G[p]
         if G > 1:
@@ -175,6 +198,16 @@ class TreeController:
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         t = float(t)
+        b = self._b
+        if b.hybrid:
+            if self._p >= 0 and b.sys.impact_detected(self._x_prev, x):
+                if b.impact[self._p]:
+                    nxt = int(b.next_piece[self._p])
+                    self._offset = float(b.t0[nxt]) - t
+                    self._p = nxt
+                else:
+                    self._p = -1
+            self._x_prev = x.copy()
         if self._p < 0:
             self._enter(t, x)
         fl = self._b.fl

@@ -30,18 +30,28 @@ with lambda_r free, sigma_rj SOS and g_rj >= 0 describing region r; it proves
 Vdot = 0 (and z != 0) => V >= rho, hence Vdot < 0 on {0 < V < rho} (Vdot is negative definite at
 the origin and continuous across the regions).
 
-Branch (funnel): rho is piecewise linear between the sampled times t_k (every
-``sos_time_stride``-th grid point and the last one).  On each interval [t_k, t_k+1] with slope
-rhodot = (rho_k+1 - rho_k) / h the condition Vdot <= rhodot on the boundary V = rho is imposed at
-both ends.  For a level rho at t_k one SDP gives an upper bound on the largest Vdot on the boundary:
-    minimise gamma  s.t.  gamma - Vdot_r + lambda_r (V - rho) - sum_j sigma_rj g_rj  is SOS  per r,
-(lambda_r free: the boundary is an equality).  rho is found backwards in time, interval by
-interval: the far end caps rho_k <= rho_k+1 - h gamma_k+1, and the near end condition
-rho_k + h gamma_k(rho_k) <= rho_k+1 is solved for the largest rho_k by a bracketed
-(Illinois regula-falsi) search, every accepted level being certified by a successful program.
-Only the SDP data (numbers) change inside the search: the polynomial structure is built once per
-sampled time, with numpy, and handed to MathematicalProgram as one linear equality constraint
-and a few PSD Gram matrices.
+Branch (funnel): rho is certified at the sampled times t_k (every ``sos_time_stride``-th grid
+point and the last one) and interpolated in between: by default exponentially (linear in log rho,
+rhodot = c rho with c = ln(rho_k+1 / rho_k) / h), or linearly (``sos_interpolation="linear"``,
+rhodot = (rho_k+1 - rho_k) / h).  On every interval the condition Vdot <= rhodot on the boundary
+V = rho is imposed at both ends.  For a level rho at t_k one SDP gives an upper bound on the
+largest Vdot on the boundary (the S-procedure multiplier lambda is free: the boundary is an
+equality):
+    minimise gamma  s.t.  gamma - Vdot_r + lambda_r (V - rho) - sum_j sigma_rj g_rj  is SOS  per r.
+rho is found backwards in time, interval by interval: the far end caps rho_k (for exponential
+interpolation rho_k <= rho_k+1 exp(-h gamma_k+1 / rho_k+1), which is always positive: a funnel
+that must shrink fast backwards in time, as along saturated arcs, is never infeasible for it,
+whereas a linear rho cannot shrink faster than by h rhodot), and the near-end condition is
+solved for the largest rho_k by fixed-point steps and a bracketed (Illinois regula-falsi)
+search in log rho; every accepted level is certified by a successful program.  An interval that
+cannot be certified is split (down to single grid steps).  The nominal's defect
+e = f(x0, u0) - xd0 at the grid points between the sampled times (the cubic interpolant is only
+consistent with the dynamics at the collocation knots and midpoints) is bounded analytically,
+|2 z'S e| <= 2 sqrt(rho) sqrt(e'Se), and added to the conditions of its interval
+(``sos_defect_margin``); without it, thin funnels are not sound between the sampled times.
+Only numbers change inside the search: the polynomial structure is built once per sampled time,
+with numpy, and handed to MathematicalProgram as one linear equality constraint and a few PSD
+Gram matrices.
 
 Robustness: no initial rho has to be supplied: the search starts at the cap and shrinks;
 a program that fails numerically counts as "not certified" (after trying the fall-back solver)
@@ -94,10 +104,6 @@ def _exponents(nv: int, dmin: int, dmax: int) -> tuple[tuple[int, ...], ...]:
 def _space(nv: int, D: int) -> dict:
     """Index of every monomial of degree <= D."""
     return {e: i for i, e in enumerate(_exponents(nv, 0, D))}
-
-
-def _idx(space: dict, e) -> int:
-    return space[tuple(int(a) for a in e)]
 
 
 @functools.lru_cache(maxsize=None)
@@ -186,7 +192,8 @@ class _Derivatives:
         self.n, self.m = sys.n, sys.m
         self.symbolic = callable(getattr(sys, "f_symbolic", None))
         if self.symbolic:
-            self._build_symbolic()
+            with np.errstate(all="ignore"):     # numpy object arithmetic on Expressions
+                self._build_symbolic()
         elif order > 3:
             raise ValueError(f"{sys.name}: Taylor degree > 3 needs sys.f_symbolic")
 
@@ -197,7 +204,8 @@ class _Derivatives:
         U = sym.MakeVectorContinuousVariable(m, "u")
         v = np.concatenate([X, U])
         f = np.asarray(self.sys.f_symbolic(X, U), dtype=object).reshape(n)
-        f = np.array([sym.Expression(e) for e in f], dtype=object)
+        f = np.array([e if isinstance(e, sym.Expression) else sym.Expression(e) for e in f],
+                     dtype=object)
         layers = [f]
         cur = f
         for _ in range(self.order):
@@ -208,8 +216,7 @@ class _Derivatives:
         self.vars = v
         self.shapes = [L.shape for L in layers]
         allexpr = np.concatenate([L.reshape(-1) for L in layers])
-        const = np.array([e.is_constant() if hasattr(e, "is_constant") else
-                          len(e.GetVariables()) == 0 for e in allexpr])
+        const = np.array([len(e.GetVariables()) == 0 for e in allexpr], dtype=bool)
         self.values = np.zeros(len(allexpr))
         self.values[const] = [e.Evaluate() for e in allexpr[const]]
         self.var_idx = np.nonzero(~const)[0]
@@ -274,9 +281,8 @@ def _compose(Ds: list[np.ndarray], P: np.ndarray) -> list[np.ndarray]:
     out = []
     for j, D in enumerate(Ds):
         T = D
-        for _ in range(j):          # contract the last un-contracted v-index with P, cycling
+        for _ in range(j):          # contract the first remaining v-index; the new one goes last
             T = np.tensordot(T, P, axes=([1], [0]))
-            T = np.moveaxis(T, -1, 1) if T.ndim > 2 else T
         out.append(T / math.factorial(j))
     return out
 
@@ -327,7 +333,7 @@ def _chain_cached(name: str):
 class _Sdp:
     """Linear equalities A z = b over blocks of free variables and PSD Gram matrices."""
 
-    def __init__(self, nrows_hint: int = 0):
+    def __init__(self):
         self.cols: list[tuple[str, int]] = []     # (kind, size) per block
         self.ncol = 0
         self.rows: list[tuple[dict, np.ndarray]] = []
@@ -400,7 +406,13 @@ class _Sdp:
 # ==========================================================================================
 def _whiten(S: np.ndarray) -> np.ndarray:
     """T with T' S T = I (z = T w)."""
-    L = np.linalg.cholesky(0.5 * (S + S.T))
+    S = np.asarray(S, float)
+    if not np.all(np.isfinite(S)):
+        raise SosFailure("S is not finite")
+    try:
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        raise SosFailure("S is not positive definite") from None
     return np.linalg.inv(L).T
 
 
@@ -415,7 +427,6 @@ def _vdot_coeffs(F: list[np.ndarray], S: np.ndarray, Sdot: np.ndarray | None, xd
         G = Fj - xd0 if j == 0 else Fj
         for _ in range(j):           # contract every z index of F_j with T
             G = np.tensordot(G, T, axes=([1], [0]))
-            G = np.moveaxis(G, -1, 1) if G.ndim > 2 else G
         H = 2.0 * np.tensordot(TS, G, axes=([1], [0]))      # order j+1
         if j == 1 and Sdot is not None:
             H = H + T.T @ Sdot @ T
@@ -507,71 +518,77 @@ def _goal_program(n, regions, d, lam_deg, D, chain):
     return (None, why) if z is None else (float(z[0]), None)
 
 
-def sos_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: np.ndarray,
-                 opt) -> float:
-    """Largest rho with Vdot < 0 on {0 < V <= rho}, V = xbar' S xbar, for the degree-
-    ``sos_taylor_degree`` Taylor model of the (saturated) closed loop about the fixed point."""
-    deg = int(getattr(opt, "sos_taylor_degree", 3))
-    sat = getattr(opt, "sos_saturation", "regions")
-    chain = _chain_cached(getattr(opt, "sos_solver", "auto"))
-    lam_deg = int(getattr(opt, "sos_goal_multiplier_degree", deg + 1))
-    x0, u0 = np.asarray(x0, float), np.asarray(u0, float)
-    K = np.atleast_2d(np.asarray(K, float))
-    n = sys.n
-    vdeg = deg + 1
+def _goal_degrees(lam_deg: int, vdeg: int) -> tuple[int, int]:
+    """(d, D) of the goal program: (V^d (V - rho)) and lambda Vdot of the same (even) degree D."""
     d = max(0, (lam_deg + vdeg - 2) // 2)
     D = 2 * d + 2
     if lam_deg + vdeg > D:
         D += 2
+    return d, D
+
+
+def sos_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: np.ndarray,
+                 opt) -> float:
+    """Largest rho with Vdot < 0 on {0 < V <= rho}, V = xbar' S xbar, for the degree-
+    ``sos_taylor_degree`` Taylor model of the (saturated) closed loop about the fixed point.
+
+    Raises :class:`SosFailure` when nothing can be certified."""
+    deg = int(getattr(opt, "sos_taylor_degree", 3))
+    sat = getattr(opt, "sos_saturation", "regions")
+    chain = _chain_cached(getattr(opt, "sos_solver", "auto"))
+    lam_pref = int(getattr(opt, "sos_goal_multiplier_degree", deg + 1))
+    x0, u0 = np.asarray(x0, float), np.asarray(u0, float)
+    K = np.atleast_2d(np.asarray(K, float))
+    n, m = sys.n, sys.m
+    vdeg = deg + 1
+    if any(not (sys.u_min[i] < u0[i] < sys.u_max[i]) for i in range(m)):
+        raise SosFailure("the goal's input is at its limit")
     T = _whiten(S)
     zero = np.zeros(n)
     forms = _input_forms(sys, u0, K, T)
-    if any(not (sys.u_min[i] < u0[i] < sys.u_max[i]) for i in range(sys.m)):
-        raise SosFailure("goal input is at its limit")
-
-    def vdot(mode):
-        F = taylor_closed_loop(sys, x0, u0, K, mode, deg)
-        return sum(_vdot_coeffs(F, S, None, zero, T, D))
-
-    v_lin = vdot((0,) * sys.m)
-    H = np.zeros((n, n))          # Hessian check: Vdot negative definite at the origin
-    for (i, e) in enumerate(_exponents(n, 2, 2)):
-        idx = [k for k in range(n) for _ in range(e[k])]
-        a, b = idx
-        val = v_lin[_space(n, D)[e]]
-        if a == b:
-            H[a, a] = val
-        else:
-            H[a, b] = H[b, a] = val / 2
-    if np.max(np.linalg.eigvalsh(H)) >= -1e-9:
+    lin = (0,) * m
+    F = {lin: taylor_closed_loop(sys, x0, u0, K, lin, deg)}
+    # Vdot must be negative definite at the origin (then Vdot = 0 => V >= rho is enough)
+    SA = S @ F[lin][1]
+    if np.max(np.linalg.eigvalsh(T.T @ (SA + SA.T) @ T)) >= -1e-9:
         raise SosFailure("Vdot of the goal controller is not negative definite at the origin")
-    rho0, why = _goal_program(n, [(v_lin, [], True)], d, lam_deg, D, chain)
-    if rho0 is None or not rho0 > 0:
-        raise SosFailure(f"goal region-of-attraction program failed ({why})")
     # largest level whose ellipsoid stays inside the unsaturated slab
     rho_slab = np.inf
     for i, (ui, a, na) in enumerate(forms):
         if na > 0:
             margin = min(float(sys.u_max[i]) - ui, ui - float(sys.u_min[i]))
             rho_slab = min(rho_slab, (margin / na) ** 2)
-    if rho0 <= rho_slab:
-        return float(rho0)                  # saturation is never active inside
-    if sat == "slab":
-        return float(rho_slab)
-    # region programs, with the regions that meet a generous ball (radius^2 = rho0)
-    R = math.sqrt(rho0) * 1.0001
-    regions = []
-    for mode in _modes(sys.m, sat):
-        gl = _region_constraints(sys, forms, R, mode)
-        if gl is None:
+
+    def vdot(mode, D):
+        if mode not in F:
+            F[mode] = taylor_closed_loop(sys, x0, u0, K, mode, deg)
+        return sum(_vdot_coeffs(F[mode], S, None, zero, T, D))
+
+    why = ""
+    for lam_deg in dict.fromkeys([lam_pref, 2, 0]):     # fall back to smaller programs
+        d, D = _goal_degrees(lam_deg, vdeg)
+        rho0, why = _goal_program(n, [(vdot(lin, D), [], True)], d, lam_deg, D, chain)
+        if rho0 is None or not rho0 > 0:
             continue
-        gs = [_linear_poly(c0, a, 1) for c0, a in gl]
-        regions.append((v_lin if mode == (0,) * sys.m else vdot(mode), gs, all(s == 0 for s in mode)))
-    rho1, why = _goal_program(n, regions, d, lam_deg, D, chain)
-    if rho1 is None or not rho1 > 0:
-        return float(rho_slab)            # documented fall-back: the unsaturated slab
-    # regions were selected inside the ball of level rho0 >= rho1: the certificate holds
-    return float(min(max(rho1, rho_slab), rho0))
+        if rho0 <= rho_slab:
+            return float(rho0)                  # saturation is never active inside
+        if sat == "slab":
+            return float(rho_slab)
+        # the region programs, with the regions that meet the ball of level rho0
+        R = math.sqrt(rho0) * (1 + 1e-6)
+        regions = []
+        for mode in _modes(m, sat):
+            gl = _region_constraints(sys, forms, R, mode)
+            if gl is None:
+                continue
+            gs = [_linear_poly(c0, a, 1) for c0, a in gl]
+            regions.append((vdot(mode, D), gs, all(s == 0 for s in mode)))
+        rho1, why1 = _goal_program(n, regions, d, lam_deg, D, chain)
+        if rho1 is None or not rho1 > 0:
+            return float(rho_slab)              # fall-back: the unsaturated slab
+        # regions were selected inside the ball of level rho0: the certificate holds up to it
+        return float(min(max(rho1, rho_slab), rho0))
+    raise SosFailure(f"goal region-of-attraction program failed ({why})")
 
 
 # ==========================================================================================
@@ -644,6 +661,9 @@ class _FunnelProgram:
             gl = _region_constraints(self.sys, mdl.forms, r, mode)
             if gl is None:
                 continue
+            if gl and self.sat == "slab":
+                self.last_reason = "the boundary leaves the unsaturated slab"
+                return np.inf
             count += 1
             vd = scale @ self._vdot(k, mode)
             lam = sdp.free(self.nlam)
@@ -672,75 +692,156 @@ def _knots(G: int, stride: int) -> list[int]:
     return ks
 
 
-def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None) -> np.ndarray:
-    """Funnel levels rho (G,) on the branch grid, rho[-1] = rho_final, certified by SOS programs at
-    the sampled times (every ``sos_time_stride``-th grid point) and linear in between."""
-    G = len(sol.t)
-    if not rho_final > 0:
-        raise SosFailure(f"end-set level {rho_final!r} is not positive")
-    prog = _FunnelProgram(sys, sol, opt)
-    ks = _knots(G, getattr(opt, "sos_time_stride", 4))
+def _level_search(prog: "_FunnelProgram", k: int, h: float, r1: float, m1: float, opt,
+                  tau: np.ndarray | None = None, dn: np.ndarray | None = None):
+    """Largest certified rho_k for the interval [t_k, t_k + h] that ends at level r1, whose
+    far-end bound on Vdot is m1.
+
+    Interpolation "exponential": rho(t) = rho_k (r1/rho_k)^((t - t_k)/h), rhodot = c rho with
+    c = ln(r1/rho_k)/h; "linear": rhodot = (r1 - rho_k)/h.  Both ends must satisfy
+    Vdot <= rhodot on V = rho.  The nominal's defect e = f(x0, u0) - xd0 at the grid points
+    inside the interval (relative times ``tau``, dn = sqrt(e'Se)) adds |2 z'S e| <= 2 sqrt(rho) dn
+    at the level rho(t_j) there, on top of the larger of the two ends' bounds.
+    Returns (rho_k, its Vdot bound) or (None, reason)."""
     tol = float(getattr(opt, "sos_rel_tol", 0.02))
     steps = int(getattr(opt, "sos_search_steps", 10))
     growth = float(getattr(opt, "growth", 4.0))
     floor = float(getattr(opt, "rho_floor", 1e-6))
-    rk = np.empty(len(ks))
-    rk[-1] = rho_final
-    m_next = prog.max_vdot(ks[-1], rho_final)
-    if not np.isfinite(m_next):
+    expo = getattr(opt, "sos_interpolation", "exponential") != "linear"
+    if tau is None or dn is None or not np.any(dn > 0):
+        tau, dn = np.zeros(0), np.zeros(0)
+    else:
+        keep = dn > 0
+        tau, dn = tau[keep], dn[keep]
+    t_k = prog.sol.t[k]
+    # far end alone: Vdot(t_k+1) <= rhodot(t_k+1)
+    cap = r1 * math.exp(-h * m1 / r1) if expo else r1 - h * m1
+    cap = min(cap, growth * r1)
+    if not cap > floor:
+        return None, (f"Vdot > rhodot at t={t_k + h:.3f} for every rho(t={t_k:.3f})"
+                      f" (max Vdot on the boundary {m1:.3g}, rho={r1:.3g})")
+    log_r1 = math.log(r1)
+
+    def need(x, mv):
+        """required rhodot (or rate c, exponential) at rho_k = e^x given its Vdot bound mv."""
+        r = math.exp(x)
+        if expo:
+            lev = np.exp(x + tau * (log_r1 - x))
+            dr = float(np.max(2 * dn / np.sqrt(lev))) if len(dn) else 0.0
+            return max(mv / r, m1 / r1) + dr
+        lev = r + tau * (r1 - r)
+        dr = float(np.max(2 * dn * np.sqrt(lev))) if len(dn) else 0.0
+        return max(mv, m1) + dr
+
+    def psi(x):
+        """required minus available rhodot at rho_k = e^x (<= 0: certified)."""
+        r = math.exp(x)
+        mv = prog.max_vdot(k, r)
+        req = need(x, mv)
+        avail = (log_r1 - x) / h if expo else (r1 - r) / h
+        return req - avail, mv, req
+
+    def fixed_point(x, req):
+        """The level at which the available rhodot would equal this requirement."""
+        if expo:
+            return log_r1 - h * req
+        y = r1 - h * req
+        return math.log(y) if y > 0 else x - math.log(4.0)
+
+    x_hi = math.log(cap)
+    p_hi, m_hi, req_hi = psi(x_hi)
+    if p_hi <= 0:
+        return cap, m_hi
+    # 1) find a certified level: fixed-point steps from above, then geometric steps
+    x_lo = p_lo = m_lo = None
+    x, md = x_hi, req_hi
+    x_floor = math.log(floor)
+    for it in range(steps + 8):
+        if np.isfinite(md):
+            xn = min(fixed_point(x, md), x - math.log(1.0 + tol))
+            if it >= 3:                  # slow convergence: at least halve
+                xn = min(xn, x - math.log(2.0))
+        else:
+            xn = x - math.log(4.0)       # program failed: shrink
+        if xn < x_floor:
+            break
+        px, mx, mdx = psi(xn)
+        if px <= 0:
+            x_lo, p_lo, m_lo = xn, px, mx
+            break
+        x, md = xn, mdx
+        x_hi, p_hi = xn, px
+    if x_lo is None:
+        return None, (f"no level certified at t={t_k:.3f} down to {floor:g} "
+                      f"({prog.last_reason or 'Vdot > rhodot'})")
+    # 2) refine inside the bracket [x_lo, x_hi] (Illinois regula falsi in log rho)
+    side = 0
+    for _ in range(steps):
+        if x_hi - x_lo <= math.log(1.0 + tol):
+            break
+        if np.isfinite(p_hi):
+            xn = (x_lo * p_hi - x_hi * p_lo) / (p_hi - p_lo)
+            w = x_hi - x_lo
+            xn = min(max(xn, x_lo + 0.05 * w), x_hi - 0.05 * w)
+        else:
+            xn = 0.5 * (x_lo + x_hi)
+        px, mx, _ = psi(xn)
+        if px <= 0:
+            x_lo, p_lo, m_lo = xn, px, mx
+            if side == -1 and np.isfinite(p_hi):
+                p_hi *= 0.5
+            side = -1
+        else:
+            x_hi, p_hi = xn, px
+            if side == 1:
+                p_lo *= 0.5
+            side = 1
+    return math.exp(x_lo), m_lo
+
+
+def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None) -> np.ndarray:
+    """Funnel levels rho (G,) on the branch grid, rho[-1] = rho_final, certified by SOS programs at
+    the sampled times (every ``sos_time_stride``-th grid point; an interval that cannot be
+    certified is split, down to single grid steps) and interpolated in between
+    (``sos_interpolation``: exponential, i.e. linear in log rho, or linear).
+
+    Raises :class:`SosFailure` when no positive level can be certified."""
+    G = len(sol.t)
+    if not rho_final > 0:
+        raise SosFailure(f"end-set level {rho_final!r} is not positive")
+    prog = _FunnelProgram(sys, sol, opt)
+    regular = _knots(G, getattr(opt, "sos_time_stride", 4))
+    b = G - 1
+    r_b = float(rho_final)
+    m_b = prog.max_vdot(b, r_b)
+    if not np.isfinite(m_b):
         raise SosFailure(f"end set not certified at t={sol.t[-1]:.3f} ({prog.last_reason})")
-    for j in range(len(ks) - 2, -1, -1):
-        k, k1 = ks[j], ks[j + 1]
-        h = sol.t[k1] - sol.t[k]
-        r1 = rk[j + 1]
-        cap = min(r1 - h * m_next, growth * r1)
-        if not cap > floor:
-            raise SosFailure(f"Vdot > rhodot at t={sol.t[k1]:.3f} for every rho(t={sol.t[k]:.3f}) "
-                             f"(max Vdot on the boundary {m_next:.3g}, rho={r1:.3g})")
-
-        def psi(r):
-            mv = prog.max_vdot(k, r)
-            return r + h * mv - r1, mv
-
-        hi = cap
-        p_hi, m_hi = psi(hi)
-        if p_hi <= 0:
-            rk[j], m_next = hi, m_hi
-            continue
-        lo, p_lo, m_lo = 0.0, -r1, None
-        side = 0
-        for _ in range(steps):
-            if hi - lo <= tol * hi and m_lo is not None:
+    # defect of the nominal at the grid points between the sampled times (zero at collocation
+    # knots and midpoints, not in between): |2 z'S e| <= 2 sqrt(rho) sqrt(e'Se) on V = rho
+    if getattr(opt, "sos_defect_margin", True):
+        e = np.asarray(sys.f(sol.x0, sol.u0), float) - sol.xd0
+        dn = np.sqrt(np.maximum(np.einsum("gi,gij,gj->g", e, sol.S, e), 0.0))
+    else:
+        dn = np.zeros(G)
+    ks, rs = [b], [r_b]
+    while b > 0:
+        a = max(k for k in regular if k < b)
+        while True:
+            h = sol.t[b] - sol.t[a]
+            r_a, m_a = _level_search(prog, a, h, r_b, m_b, opt,
+                                     (sol.t[a + 1:b] - sol.t[a]) / h, dn[a + 1:b])
+            if r_a is not None:
                 break
-            if np.isfinite(p_hi) and (m_lo is not None or lo == 0.0):
-                x = (lo * p_hi - hi * p_lo) / (p_hi - p_lo)
-                x = min(max(x, lo + 0.02 * (hi - lo)), hi - 0.02 * (hi - lo))
-            else:
-                x = 0.5 * (lo + hi) if lo > 0 else 0.25 * hi
-            px, mx = psi(x)
-            if px <= 0:
-                lo, p_lo, m_lo = x, px, mx
-                if side == -1:
-                    p_hi *= 0.5          # Illinois: keep the stale end from stalling the search
-                side = -1
-            else:
-                hi, p_hi = x, px
-                if side == 1 and np.isfinite(p_lo):
-                    p_lo *= 0.5
-                side = 1
-        if m_lo is None:
-            # nothing certified yet: geometric shrink down to the floor
-            x = hi
-            while x > floor:
-                x *= 0.1
-                px, mx = psi(x)
-                if px <= 0:
-                    lo, m_lo = x, mx
-                    break
-        if m_lo is None or not lo > floor:
-            raise SosFailure(f"no level certified at t={sol.t[k]:.3f} down to {floor:g} "
-                             f"({prog.last_reason or 'Vdot > rhodot'})")
-        rk[j], m_next = lo, m_lo
-    rho = np.interp(sol.t, sol.t[ks], rk)
+            if b - a <= 1:
+                raise SosFailure(m_a)
+            a = b - (b - a) // 2             # split the interval and try the shorter one
+        ks.append(a)
+        rs.append(r_a)
+        b, r_b, m_b = a, r_a, m_a
+    ks, rs = np.array(ks[::-1]), np.array(rs[::-1])
+    if getattr(opt, "sos_interpolation", "exponential") == "linear":
+        rho = np.interp(sol.t, sol.t[ks], rs)
+    else:
+        rho = np.exp(np.interp(sol.t, sol.t[ks], np.log(rs)))
     rho[-1] = rho_final
     return rho

@@ -31,10 +31,19 @@ class CollocationOptions:
     duration_bounds: tuple[float, float] = (0.2, 4.0)  #: bounds of each segment's duration [s]
     time_weight: float = 1.0           #: cost = integral u'Ru dt + time_weight * duration
     timeout_s: float = 40.0            #: wall-clock limit of one solve (the paper's 40 s)
-    solver: str = "snopt"              #: "snopt" or "ipopt"; the other is the fall-back
+    solver: str = "snopt"              #: "snopt" or "ipopt"
+    #: after the first solver's tries fail (or it is missing, or raised), try the other once
     fallback: bool = True
+    #: further tries from another initial guess after a local infeasibility
+    retries: int = 1
     major_iterations: int = 300
     tolerance: float = 1e-6
+    #: random initial inputs are drawn in this fraction of the input range (1: the paper's guess;
+    #: for strong actuators full-range noise makes the first iterate so infeasible that the
+    #: solver gives up, so such systems document a smaller scale)
+    guess_input_scale: float = 1.0
+    #: optional (low, high) bounds on every knot's state (e.g. keep a walker's legs below horizontal)
+    state_bounds: tuple | None = None
 
 
 @dataclass
@@ -112,12 +121,13 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
               impacts: int = 0, periodic: bool = False, options: CollocationOptions | None = None,
               rng: np.random.Generator | None = None,
               guess: Trajectory | None = None,
-              extra_constraints=None) -> CollocationResult:
+              extra_constraints=None, abort=None) -> CollocationResult:
     """Plan from ``x_start`` to ``x_end`` through ``impacts`` impacts (mode sequence of
     ``impacts + 1`` segments), or a periodic orbit (``periodic=True``: x_start = reset(x_end)).
 
     ``x_start``/``x_end`` may be None (free).  Failures (infeasible, timed out, solver error) come
-    back as ``success=False``, never as exceptions.
+    back as ``success=False``, never as exceptions.  ``abort()`` returning True ends a solve early
+    (an interrupted build).
     """
     opt = options or CollocationOptions()
     rng = rng or np.random.default_rng(0)
@@ -129,7 +139,8 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     t_start = time.perf_counter()
 
     def check_time():
-        if time.perf_counter() - t_start > opt.timeout_s:
+        # raised inside the solver's callback: the solve ends, the result is a failure
+        if time.perf_counter() - t_start > opt.timeout_s or (abort is not None and abort()):
             raise _Timeout()
 
     # ---- dynamics defects of all segments (one constraint, exact Jacobian) -------------------
@@ -185,6 +196,9 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     for s in range(nseg):
         U_vars = z[lay.u_idx[s]].ravel()
         N = lay.knots[s]
+        if opt.state_bounds is not None:
+            lo, hi = (np.asarray(b, float) for b in opt.state_bounds)
+            prog.AddBoundingBoxConstraint(np.tile(lo, N), np.tile(hi, N), z[lay.x_idx[s]].ravel())
         prog.AddBoundingBoxConstraint(np.tile(sys.u_min, N), np.tile(sys.u_max, N), U_vars)
         prog.AddBoundingBoxConstraint(opt.duration_bounds[0], opt.duration_bounds[1], z[lay.T_idx[s]])
     if extra_constraints is not None:
@@ -209,61 +223,83 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     prog.AddCost(lambda zz: _autodiff(cost)(zz)[0], z)
 
     # ---- initial guess: straight line in state, random inputs (the paper's) ------------------
-    z0 = np.zeros(lay.size)
-    if guess is not None:
-        for s, seg in enumerate(guess.segments[:nseg]):
-            tq = np.linspace(seg.t0, seg.tf, lay.knots[s])
-            xg, ug = seg(tq)
-            z0[lay.x_idx[s]] = xg
-            z0[lay.u_idx[s]] = ug
-            z0[lay.T_idx[s]] = np.clip(seg.tf - seg.t0, *opt.duration_bounds)
-    else:
+    guess_seed = int(rng.integers(2**32))
+
+    def initial_guess(variant: int) -> np.ndarray:
+        vrng = np.random.default_rng([guess_seed, variant])
+        z0 = np.zeros(lay.size)
+        if guess is not None and variant == 0:
+            for s, seg in enumerate(guess.segments[:nseg]):
+                tq = np.linspace(seg.t0, seg.tf, lay.knots[s])
+                xg, ug = seg(tq)
+                z0[lay.x_idx[s]] = xg
+                z0[lay.u_idx[s]] = ug
+                z0[lay.T_idx[s]] = np.clip(seg.tf - seg.t0, *opt.duration_bounds)
+            return z0
         xa = x_start if x_start is not None else (x_end if x_end is not None else np.zeros(n))
         xb = x_end if x_end is not None else xa
-        total = nseg * sum(lay.knots) // nseg
-        lam = np.linspace(0.0, 1.0, total)
-        line = xa + lam[:, None] * (xb - xa)
+        total = sum(lay.knots)
+        line = xa + np.linspace(0.0, 1.0, total)[:, None] * (xb - xa)
+        lo, hi = opt.duration_bounds
+        # the retry starts from a longer duration: slow, gentle motions are feasible more often
+        T_guess = 0.5 * (lo + hi) if variant == 0 else lo + 0.8 * (hi - lo)
+        mid, half = 0.5 * (sys.u_max + sys.u_min), 0.5 * (sys.u_max - sys.u_min)
         k = 0
         for s in range(nseg):
             N = lay.knots[s]
             z0[lay.x_idx[s]] = line[k:k + N]; k += N
-            z0[lay.u_idx[s]] = rng.uniform(sys.u_min, sys.u_max, size=(N, m))
-            z0[lay.T_idx[s]] = float(np.mean(opt.duration_bounds)) / nseg * (1 if nseg == 1 else nseg)
+            z0[lay.u_idx[s]] = mid + opt.guess_input_scale * half * vrng.uniform(-1, 1, size=(N, m))
+            z0[lay.T_idx[s]] = T_guess
+        return z0
 
-    order = [opt.solver] + ([{"snopt": "ipopt", "ipopt": "snopt"}[opt.solver]] if opt.fallback else [])
+    # the first solver, with ``retries`` more tries from other guesses after a failure; then the
+    # other solver once (``fallback``), which also covers a solver that is missing or broke
+    other = {"snopt": "ipopt", "ipopt": "snopt"}[opt.solver]
+    attempts = [(opt.solver, v) for v in range(1 + opt.retries)] + ([(other, 0)] if opt.fallback else [])
     last_status = ""
-    for name in order:
-        t_start = time.perf_counter()
+    used = opt.solver
+    i = 0
+    while i < len(attempts):
+        name, variant = attempts[i]
+        i += 1
+        used = name
         solver = SnoptSolver() if name == "snopt" else IpoptSolver()
+        if not solver.available():
+            last_status = f"{name}: not available"
+            continue
         so = SolverOptions()
+        remaining = opt.timeout_s - (time.perf_counter() - t_start)
+        if remaining <= 0:
+            last_status = f"{name}: timed out after {opt.timeout_s:g} s"
+            break
         if name == "snopt":
             so.SetOption(solver.solver_id(), "Major iterations limit", opt.major_iterations)
             so.SetOption(solver.solver_id(), "Major feasibility tolerance", opt.tolerance)
             so.SetOption(solver.solver_id(), "Major optimality tolerance", 1e-4)
         else:
             so.SetOption(solver.solver_id(), "max_iter", 10 * opt.major_iterations)
-            so.SetOption(solver.solver_id(), "max_wall_time", float(opt.timeout_s))
+            so.SetOption(solver.solver_id(), "max_wall_time", float(remaining))
             so.SetOption(solver.solver_id(), "tol", opt.tolerance)
             so.SetOption(solver.solver_id(), "print_level", 0)
         try:
-            res = solver.Solve(prog, z0, so)
+            res = solver.Solve(prog, initial_guess(variant), so)
         except _Timeout:
             last_status = f"{name}: timed out after {opt.timeout_s:g} s"
-            continue
+            break
         except Exception as exc:  # the solver's own failure is a planning failure, not a crash
             if isinstance(exc.__cause__, _Timeout) or "_Timeout" in repr(exc):
                 last_status = f"{name}: timed out after {opt.timeout_s:g} s"
-            else:
-                last_status = f"{name}: {type(exc).__name__}: {exc}"
+                break
+            last_status = f"{name}: {type(exc).__name__}: {exc}"
             continue
-        wall = time.perf_counter() - t_start
         last_status = f"{name}: {res.get_solution_result()}"
         if not res.is_success():
             continue
         zs = res.GetSolution(z)
         traj = _to_trajectory(sys, lay, zs)
-        return CollocationResult(True, traj, float(res.get_optimal_cost()), name, last_status, wall)
-    return CollocationResult(False, None, solver=order[-1], status=last_status,
+        return CollocationResult(True, traj, float(res.get_optimal_cost()), name, last_status,
+                                 time.perf_counter() - t_start, {"attempt": i})
+    return CollocationResult(False, None, solver=used, status=last_status,
                              wall_time_s=time.perf_counter() - t_start)
 
 

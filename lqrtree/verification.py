@@ -37,6 +37,17 @@ class VerifierOptions:
     goal_radii: int = 60         #: radii scanned per direction for the goal region of attraction
     goal_rho_max: float = 1e3
     goal_horizon_s: float = 5.0  #: rollout length for the goal (simulation verifier)
+    # sos verifier (lqrtree.sos)
+    sos_taylor_degree: int = 3   #: degree of the Taylor model of the closed loop
+    sos_time_stride: int = 4     #: SOS conditions at every this-many-th grid point (and the last)
+    sos_multiplier_degree: int = 2       #: degree of the boundary multiplier (branches)
+    sos_goal_multiplier_degree: int = 4  #: degree of the multiplier of Vdot (goal; Drake's choice)
+    sos_saturation: str = "regions"      #: "regions" (Tedrake 2010 split) or "slab"
+    sos_rel_tol: float = 0.02    #: relative precision of each sampled time's level search
+    sos_search_steps: int = 10   #: SDPs per sampled time in the level search (at most)
+    sos_solver: str = "auto"     #: auto (Mosek if licensed, else Clarabel; CSDP fall-back) or a name
+    sos_defect_margin: bool = True       #: bound the nominal's defect between sampled times
+    sos_interpolation: str = "exponential"   #: rho between sampled times: "exponential" or "linear"
 
 
 # ------------------------------------------------------------------------------------------

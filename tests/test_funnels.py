@@ -34,7 +34,7 @@ def test_goal_region_of_attraction_simulation_is_sound(pendulum, rng):
 
 
 def _branch(pendulum):
-    res = collocate(pendulum, np.array([2.0, -3.0]), pendulum.x_goal)
+    res = collocate(pendulum, np.array([2.0, 2.0]), pendulum.x_goal)
     assert res.success
     K, S = lqr(pendulum, pendulum.x_goal, pendulum.u_goal)
     return tvlqr(pendulum, res.trajectory, S)[0]

@@ -79,6 +79,7 @@ class CompassGait(System):
     input_names = ("tau_hip",)
     hybrid = True
     guard_direction = -1
+    phase_planes = ((0, 2), (1, 3))
 
     def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
                  b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,
@@ -269,6 +270,37 @@ class CompassGait(System):
         x = np.asarray(x, dtype=float)
         sw, st = x[..., 0], x[..., 1]
         return self.l * np.stack([np.sin(st) - np.sin(sw), np.cos(st) - np.cos(sw)], axis=-1)
+
+    def step_length(self, x):
+        """Forward distance from the stance toe to the swing toe (the step at heel strike)."""
+        return self.foot_positions(x)[..., 0]
+
+    def step_length_gradient(self, x):
+        x = np.asarray(x, dtype=float)
+        g = np.zeros(x.shape)
+        g[..., 0] = -self.l * np.cos(x[..., 0])
+        g[..., 1] = self.l * np.cos(x[..., 1])
+        return g
+
+    def impact_detected(self, x_prev, x):
+        """From a state stream alone: the legs' angles swapped between two samples (the angles
+        are continuous except at heel strike, where they trade places)."""
+        x_prev, x = np.asarray(x_prev, float), np.asarray(x, float)
+        same = np.abs(x[..., 0] - x_prev[..., 0]) + np.abs(x[..., 1] - x_prev[..., 1])
+        swapped = np.abs(x[..., 0] - x_prev[..., 1]) + np.abs(x[..., 1] - x_prev[..., 0])
+        return swapped < 0.5 * same
+
+    def draw(self, ax, x):
+        """Stick figure: stance leg (blue), swing leg (red), hip mass, ground."""
+        hip = self.hip_position(x)
+        foot = self.foot_positions(x)
+        ax.plot([-1.5, 1.5], [0, 0], color="0.4", lw=1)
+        ax.plot([0, hip[0]], [0, hip[1]], color="tab:blue", lw=3)
+        ax.plot([hip[0], foot[0]], [hip[1], foot[1]], color="tab:red", lw=3)
+        ax.plot(*hip, "ko", ms=12)
+        ax.set_xlim(hip[0] - 1.3, hip[0] + 1.3)
+        ax.set_ylim(-0.3, 1.4)
+        ax.set_aspect("equal")
 
     @staticmethod
     def to_drake_state(x):

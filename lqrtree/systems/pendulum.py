@@ -49,6 +49,13 @@ class Pendulum(System):
         thd, thdd = np.broadcast_arrays(thd, thdd)
         return np.stack([thd, thdd], axis=-1)
 
+    def f_symbolic(self, x, u):
+        """f with pydrake symbolic arguments (the sos verifier's exact Taylor models)."""
+        from pydrake.symbolic import sin
+        ml2 = self.mass * self.length**2
+        thdd = (u[0] - self.damping * x[1] - self.mass * self.gravity * self.length * sin(x[0])) / ml2
+        return np.array([x[1] + 0.0, thdd], dtype=object)
+
     def jacobians(self, x, u):
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
