@@ -131,3 +131,11 @@ def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | Non
     from .tree import Piece, Tree
     return Tree(sys, [Piece(sol, np.asarray(rho, float), 0, next_piece=0, next_index=0, impact=True)],
                 dict(meta or {}))
+
+
+def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
+                 c_range: tuple[float, float] = (1e-3, 1e3)) -> np.ndarray:
+    """rho^l(t) of the limit cycle: the largest level at the end of the step whose funnel (sampling
+    conditions over the step) the closed loop maps into itself through the impact."""
+    from .verification import hybrid_rho
+    return hybrid_rho(sys, sol, sol, None, opts, rng, c_range)

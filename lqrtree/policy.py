@@ -46,6 +46,7 @@ class BatchPolicy:
         self.piece = np.full(batch, -1)
         self.offset = np.zeros(batch)
         self.x_prev = np.full((batch, self.sys.n), np.nan)
+        self.t_prev = np.zeros(batch)
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
@@ -65,6 +66,26 @@ class BatchPolicy:
             best_out = np.argmin(ratio, axis=1)
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
         return out
+
+    def _resync(self, idx: np.ndarray, t: np.ndarray, X: np.ndarray, grid: int = 9) -> None:
+        """Enter the post-impact piece at the time since the impact that fits the state best:
+        the impact fell somewhere since the previous sample, and a clock off by one sample
+        period is a large error right after a heel strike."""
+        p_next = self.next_piece[self.piece[idx]]
+        since = np.clip(t[idx] - self.t_prev[idx], 0.0, None)
+        s = np.linspace(0.0, 1.0, grid)
+        taus = self.t0[p_next][:, None] + since[:, None] * s[None]          # (k, grid)
+        saved = self.piece
+        self.piece = np.repeat(p_next, grid)
+        i0, i1, a = self._interp(taus.ravel())
+        self.piece = saved
+        fl = self.fl
+        x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
+        d = self.sys.wrap(np.repeat(X[idx], grid, axis=0) - x0)
+        V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d).reshape(len(idx), grid)
+        best = taus[np.arange(len(idx)), np.argmin(V, axis=1)]
+        self.piece[idx] = p_next
+        self.offset[idx] = best - t[idx]
 
     def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
         """Start each closed loop on the given flat rows (instead of looking the state up)."""
@@ -97,12 +118,13 @@ class BatchPolicy:
             hit = ~new & self.sys.impact_detected(self.x_prev, X)
             if hit.any():
                 expected = hit & self.impact[self.piece]
-                p = self.piece[expected]
-                self.offset[expected] = self.t0[self.next_piece[p]] - t[expected]
-                self.piece[expected] = self.next_piece[p]
+                idx = np.nonzero(expected)[0]
+                if len(idx):
+                    self._resync(idx, t, X)
                 new = new | (hit & ~expected)
         if self.hybrid:
             self.x_prev = X.copy()
+            self.t_prev = t.copy()
         if new.any():
             self._enter(new, t, X)
         # hand over to the next piece at the end of the current one (possibly several)
@@ -160,6 +182,7 @@ class TreeController:
         self._p = -1
         self._offset = 0.0
         self._x_prev = None
+        self._t_prev = 0.0
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
@@ -202,12 +225,14 @@ class TreeController:
         if b.hybrid:
             if self._p >= 0 and b.sys.impact_detected(self._x_prev, x):
                 if b.impact[self._p]:
-                    nxt = int(b.next_piece[self._p])
-                    self._offset = float(b.t0[nxt]) - t
-                    self._p = nxt
+                    # the batch policy's re-synchronisation, on a one-element batch
+                    b.piece, b.offset, b.t_prev = np.array([self._p]), np.array([self._offset]), np.array([self._t_prev])
+                    b._resync(np.array([0]), np.array([t]), x[None])
+                    self._p, self._offset = int(b.piece[0]), float(b.offset[0])
                 else:
                     self._p = -1
             self._x_prev = x.copy()
+            self._t_prev = t
         if self._p < 0:
             self._enter(t, x)
         fl = self._b.fl

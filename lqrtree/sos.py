@@ -22,7 +22,8 @@ polynomial of f(x0 + z, u_lim).  Each region's condition carries S-procedure mul
 (SOS polynomials) on the linear inequalities that define it.  Regions that do not meet the set
 being certified are dropped, so a funnel that never saturates costs one SOS constraint.
 (Option ``sos_saturation="slab"`` instead restricts rho so that the set stays inside the
-unsaturated slab; it is also the automatic fall-back when the region programs fail numerically.)
+unsaturated slab; for the goal it is also the automatic fall-back when the region program fails
+numerically.)
 
 Goal (fixed point): Drake's ``RegionOfAttraction`` formulation, one SDP:
     maximise rho  s.t.  V^d (V - rho) + lambda_r Vdot_r - sum_j sigma_rj g_rj  is SOS  per region r,

@@ -37,6 +37,9 @@ class VerifierOptions:
     goal_radii: int = 60         #: radii scanned per direction for the goal region of attraction
     goal_rho_max: float = 1e3
     goal_horizon_s: float = 5.0  #: rollout length for the goal (simulation verifier)
+    impact_window: float = 0.1   #: fraction of a piece simulated on each side of an impact
+    impact_samples: int = 200    #: states per start time of the impact check
+    level_bisection_steps: int = 14
     # sos verifier (lqrtree.sos)
     sos_taylor_degree: int = 3   #: degree of the Taylor model of the closed loop
     sos_time_stride: int = 4     #: SOS conditions at every this-many-th grid point (and the last)
@@ -205,3 +208,89 @@ def simulation_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarr
             return float(rho)
         rho = opt.shrink * float(V0[~ok].min())
     return float(rho)
+
+
+# ------------------------------------------------------------------------------------------
+# through an impact (hybrid systems)
+# ------------------------------------------------------------------------------------------
+def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution, rhoB: np.ndarray,
+                     opt: VerifierOptions, rng: np.random.Generator) -> bool:
+    """States of A's funnel shortly before its impact, run through the real impact (guard found by
+    root-finding, the reset map) under the tree controller's own impact handling, must lie in B's
+    funnel afterwards.  A is B for a limit cycle.  The V̇ conditions cannot speak for this part:
+    off-nominal states strike early or late, and the reset is nonlinear."""
+    from .policy import BatchPolicy
+    from .simulation import simulate
+    from .tree import Piece, Tree
+    cycle = A is B
+    pieces = [Piece(A, rhoA, 0, next_piece=0 if cycle else 1, next_index=0, impact=True)]
+    if not cycle:
+        pieces.append(Piece(B, rhoB, 0, next_piece=1, next_index=len(B.t) - 1))
+    mini = Tree(sys, pieces)
+    GA, GB = len(A.t), len(B.t)
+    h = A.t[1] - A.t[0]
+    w_pre = max(2, int(round(opt.impact_window * (GA - 1))))
+    w_post = max(1, min(int(round(opt.impact_window * (GB - 1))), GB - 2))
+    fl = mini.flat()
+    for k0 in sorted({GA - 1 - w_pre, GA - 1 - w_pre // 2, GA - 2}):
+        if k0 < 0 or rhoA[k0] <= 0:
+            return False
+        M = opt.impact_samples
+        X = A.x0[k0] + np.concatenate([
+            ellipsoid_samples(A.S[k0], rhoA[k0], M // 2, rng),
+            boundary_points(A.S[k0], rhoA[k0], unit_directions(sys.n, M - M // 2 - 2 * sys.n, rng))])
+        pol = BatchPolicy(mini, relookup=False)
+        pol.reset(len(X))
+        pol.start_at(np.full(len(X), fl["offsets"][0] + k0))
+        duration = (GA - 1 - k0 + w_post) * h
+        dt = min(sys.control_dt, h)
+        steps = max(1, int(np.ceil(duration / dt)))
+        roll = simulate(sys, pol, X, steps * dt, dt)
+        xe = roll.x[:, -1]
+        # where each closed loop stands on its own clock after the run
+        pol(roll.t[-1], xe)
+        tau = roll.t[-1] + pol.offset
+        i0, i1, a = pol._interp(tau)
+        x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
+        d = sys.wrap(xe - x0)
+        V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d)
+        rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
+        struck = roll.impacts >= 1
+        ok = struck & ~roll.fallen & (V <= rho)
+        if not cycle:
+            ok &= pol.piece == 1
+        if not ok.all():
+            return False
+    return True
+
+
+def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
+               opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float]) -> np.ndarray:
+    """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
+    found backwards by the sampling conditions, passes the impact check into B's funnel.
+    ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized)."""
+    lo, hi = np.log(c_range[0]), np.log(c_range[1])
+    best = None
+
+    def ok(c):
+        rA = sampling_rho(sys, A, c, opt, rng)
+        if not rA[0] > opt.rho_floor:
+            return None
+        return rA if impact_window_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt, rng) else None
+
+    r = ok(np.exp(hi))
+    if r is not None:
+        return r
+    for _ in range(opt.level_bisection_steps):
+        mid = 0.5 * (lo + hi)
+        r = ok(np.exp(mid))
+        if r is not None:
+            lo, best = mid, r
+        else:
+            hi = mid
+    if best is None:
+        r = ok(np.exp(lo))
+        if r is None:
+            raise RuntimeError("no funnel level passes the impact check")
+        best = r
+    return best

@@ -1,0 +1,158 @@
+"""The compass gait's goal: the limit cycle, its periodic Riccati, and its closed loop — in our
+hybrid simulator and inside pydrake's own Simulator with Drake's CompassGait."""
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from lqrtree.limit_cycle import GaitOptions, cycle_tree, find_limit_cycle, periodic_tvlqr
+from lqrtree.control import jump_matrix
+from lqrtree.policy import BatchPolicy
+from lqrtree.simulation import simulate
+from lqrtree.systems import get_system
+
+
+@pytest.fixture(scope="module")
+def walker():
+    return get_system("compass-gait")
+
+
+@pytest.fixture(scope="module")
+def cycle(walker):
+    return find_limit_cycle(walker)
+
+
+@pytest.fixture(scope="module")
+def cycle_controller(walker, cycle):
+    sol, info = periodic_tvlqr(walker, cycle)
+    # an unbounded funnel: this tests the tracking controller, not a certificate
+    return cycle_tree(walker, sol, np.full(len(sol.t), 1e9)), sol, info
+
+
+def test_limit_cycle_is_a_periodic_walking_gait(walker, cycle):
+    seg = cycle.trajectory.segments[0]
+    opts = GaitOptions()
+    np.testing.assert_allclose(seg.x[0], walker.reset(seg.x[-1]), atol=1e-6)       # x1 = CD(xN)
+    assert abs(walker.guard(seg.x[-1])) < 1e-6 and walker.guard_active(seg.x[-1])   # heel strike
+    assert abs(cycle.step_length - opts.step_length) < 1e-6
+    assert abs(cycle.speed - opts.speed) < 1e-6 and abs(cycle.period - opts.step_length / opts.speed) < 1e-6
+    assert np.all(np.abs(seg.u) <= walker.torque_limit + 1e-6)
+    assert not np.any(walker.fallen(seg.x))
+    # no heel strike before the end: where the swing leg is in front, its foot is above ground
+    tq = np.linspace(seg.t0, seg.tf, 400)[40:-2]
+    xq = seg(tq)[0]
+    assert np.all(walker.guard(xq[walker.guard_active(xq)]) > -1e-3)
+
+
+def test_periodic_riccati_converges_to_a_fixed_point(walker, cycle, cycle_controller):
+    _, sol, info = cycle_controller
+    assert info["converged"] and info["iterations"] < GaitOptions().riccati_max_iter
+    seg = cycle.trajectory.segments[0]
+    J = jump_matrix(walker, seg.x[-1], seg.u[-1], "saltation", u_plus=seg.u[0])
+    S_end = J.T @ sol.S[0] @ J
+    assert np.linalg.norm(S_end - sol.S[-1]) <= 1e-4 * np.linalg.norm(sol.S[-1])
+    assert np.all(np.linalg.eigvalsh(sol.S) > 0)
+
+
+def test_saltation_jump_preserves_the_flow(walker, cycle):
+    seg = cycle.trajectory.segments[0]
+    J = jump_matrix(walker, seg.x[-1], seg.u[-1], "saltation", u_plus=seg.u[0])
+    # the saltation matrix maps the pre-impact vector field onto the post-impact one
+    np.testing.assert_allclose(J @ walker.f(seg.x[-1], seg.u[-1]), walker.f(seg.x[0], seg.u[0]), atol=1e-8)
+
+
+def _walk(walker, tree, x0, steps, period, sigma, n, seed):
+    pol = BatchPolicy(tree, relookup=False)
+    pol.reset(n)
+    pol.start_at(np.zeros(n, dtype=int))
+    return simulate(walker, pol, np.tile(x0, (n, 1)), steps * period + 0.2, 0.005, sigma=sigma,
+                    rng=np.random.default_rng(seed))
+
+
+def test_closed_loop_walks_100_steps_without_noise(walker, cycle, cycle_controller):
+    tree, sol, _ = cycle_controller
+    roll = _walk(walker, tree, sol.x0[0], 100, cycle.period, 0.0, 1, 0)
+    assert not roll.fallen[0] and roll.impacts[0] == 100
+
+
+def test_closed_loop_walks_20_steps_with_noise(walker, cycle, cycle_controller):
+    tree, sol, _ = cycle_controller
+    roll = _walk(walker, tree, sol.x0[0], 20, cycle.period, 0.05, 20, 1)
+    assert not roll.fallen.any()
+    assert np.all(roll.impacts >= 20)
+
+
+def test_impact_time_is_located_to_1e9(walker):
+    # open loop, no torque: compare our bisection-located heel strike with an event-located one
+    x0 = np.array([0.2, -0.2, -1.2, 0.9])
+    roll = simulate(walker, lambda t, X: np.zeros((len(X), 1)), x0[None], 1.0, 0.01)
+    assert roll.impacts[0] >= 1
+    t_ours = roll.impact_times[0][0]
+
+    def ev(t, x):
+        return walker.guard(x) if walker.guard_active(x) else 1.0
+    ev.terminal, ev.direction = True, -1
+    sol = solve_ivp(lambda t, x: walker.f(x, np.zeros(1)), (0, 1.0), x0, events=ev, rtol=1e-12, atol=1e-12)
+    # our integrator is RK4 with 10 ms steps: the located time is exact for that integrator;
+    # against the adaptive reference the difference is the integration error, not the root-finding
+    assert abs(t_ours - sol.t_events[0][0]) < 1e-6
+    # the root-finding itself: the guard at the located crossing of our own step
+    from lqrtree.simulation import _rk4
+    k = int(t_ours // 0.01)
+    xk = roll.x[0, k]
+    frac = (t_ours - 0.01 * k) / 0.01
+    g_at = walker.guard(_rk4(walker, xk[None], np.zeros((1, 1)), frac * 0.01))[0]
+    g_rate = abs(walker.guard_gradient(xk) @ walker.f(xk, np.zeros(1)))
+    assert abs(g_at) / g_rate < 1e-9
+
+
+def test_controller_inside_drakes_simulator_recovers(walker, cycle, cycle_controller):
+    """Drake's own CompassGait and its own impact handling; our controller sees only (t, x)."""
+    from pydrake.examples import CompassGait as DrakeCG, CompassGaitParams
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+
+    tree, sol, _ = cycle_controller
+    ctrl = tree.controller()
+    ctrl.reset()
+
+    class Policy(LeafSystem):
+        def __init__(self, dt):
+            super().__init__()
+            self.x_in = self.DeclareVectorInputPort("x", 4)
+            s = self.DeclareDiscreteState(1)
+            self.DeclarePeriodicDiscreteUpdateEvent(dt, 0.0, self.update)
+            self.DeclareStateOutputPort("u", s)
+
+        def update(self, context, dstate):
+            x = walker.from_drake_state(self.x_in.Eval(context))
+            dstate.get_mutable_vector().SetFromVector(ctrl(context.get_time(), x))
+
+    b = DiagramBuilder()
+    cg = b.AddSystem(DrakeCG())
+    pol = b.AddSystem(Policy(0.005))
+    b.Connect(cg.get_output_port(0), pol.get_input_port(0))
+    b.Connect(pol.get_output_port(0), cg.get_input_port(0))
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    cg_ctx = diagram.GetMutableSubsystemContext(cg, ctx)
+    params = cg_ctx.get_mutable_numeric_parameter(0)
+    params.set_slope(0.0)
+    params.set_gravity(9.8)
+    x0 = sol.x0[0] + np.array([0.0, 0.0, -0.3, 0.1])      # a velocity perturbation
+    cg_ctx.SetContinuousState(walker.to_drake_state(x0))
+    ctx.SetAccuracy(1e-8)
+    toe0 = cg_ctx.get_discrete_state(0).get_value()[0]
+    sim.AdvanceTo(10 * cycle.period)
+    x_end = walker.from_drake_state(cg_ctx.get_continuous_state_vector().CopyToVector())
+    toe = cg_ctx.get_discrete_state(0).get_value()[0]
+    steps = (toe - toe0) / cycle.step_length
+    assert not walker.fallen(x_end)
+    assert steps >= 9.5            # it kept walking, at about the nominal step length
+    assert walker.hip_height(x_end) > 0.9
+    # and our own hybrid simulator agrees on what happens
+    pol_b = BatchPolicy(tree, relookup=False)
+    pol_b.reset(1)
+    pol_b.start_at(np.zeros(1, dtype=int))
+    ours = simulate(walker, pol_b, x0[None], 10 * cycle.period, 0.005)
+    assert abs(ours.impacts[0] - steps) < 0.5 and not ours.fallen[0]
