@@ -15,8 +15,15 @@ from .tree import Tree
 class BatchPolicy:
     """Vectorised tree policy over B closed loops."""
 
-    def __init__(self, tree: Tree, root_only: bool = False, relookup: bool = True):
+    #: a closed loop leaves the funnel it follows only once V > (1 + margin) * rho there: short
+    #: excursions past a boundary (integration, interpolation) do not make it hop between funnels
+    relookup_margin: float = 1.0
+
+    def __init__(self, tree: Tree, root_only: bool = False, relookup: bool = True,
+                 relookup_margin: float | None = None):
         self.relookup = relookup
+        if relookup_margin is not None:
+            self.relookup_margin = relookup_margin
         self.tree = tree
         self.sys = tree.system
         fl = tree.flat()
@@ -144,7 +151,7 @@ class BatchPolicy:
         d = self.sys.wrap(X - x0)
         S = fl["S"][i0]
         rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
-        outside = np.einsum("bi,bij,bj->b", d, S, d) > rho
+        outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
         if self.relookup and outside.any():
             # left the current funnel (noise, a push): switch if another funnel holds the state
             r = self.lookup(X[outside])
@@ -238,7 +245,7 @@ class TreeController:
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if d @ fl["S"][i0] @ d > rho:
+        if self._b.relookup and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho:
             # pushed out of the funnel being tracked: take another one if it holds the state
             r = int(self._b.lookup(x[None])[0])
             dn = self._b.sys.wrap(x - fl["x0"][r])

@@ -51,7 +51,7 @@ class System:
     u_goal: np.ndarray | None = None
     hybrid: bool = False
     #: controller sample time and integration step of rollouts [s]
-    control_dt: float = 0.01
+    control_dt: float = 0.002
     #: shortest rollout of ``evaluate`` [s], and how long the goal must hold the state at its end
     eval_horizon_s: float = 10.0
     settle_s: float = 1.0

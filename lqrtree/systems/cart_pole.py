@@ -94,6 +94,22 @@ class CartPole(System):
         B[..., 3, 0] = -c / (l * D)
         return A, B
 
+    def draw(self, ax, x):
+        """Cart (box on a rail) and pole (rod with its point mass) in state x."""
+        from matplotlib.patches import Rectangle
+        x = np.asarray(x, dtype=float)
+        cx = float(x[0])
+        w, hgt = 0.3, 0.15
+        tip = self.pole_position(x)
+        ax.plot([cx - 2.0, cx + 2.0], [-hgt / 2, -hgt / 2], color="0.5", lw=1)
+        ax.add_patch(Rectangle((cx - w / 2, -hgt / 2), w, hgt, facecolor="tab:gray", edgecolor="k"))
+        ax.plot([cx, tip[0]], [0.0, tip[1]], "k-", lw=3)
+        ax.plot(tip[0], tip[1], "o", color="tab:blue", ms=12)
+        span = 1.4 * self.length + w
+        ax.set_xlim(cx - span, cx + span)
+        ax.set_ylim(-span, span)
+        ax.set_aspect("equal")
+
     def pole_position(self, x):
         """Cartesian (x, z) of the pole's point mass, for animation."""
         x = np.asarray(x, dtype=float)
