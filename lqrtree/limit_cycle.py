@@ -134,7 +134,7 @@ def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | Non
 
 
 def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
-                 c_range: tuple[float, float] = (1e-3, 1e3)) -> np.ndarray:
+                 c_range: tuple[float, float] = (1e-6, 1e2)) -> np.ndarray:
     """rho^l(t) of the limit cycle: the largest level at the end of the step whose funnel (sampling
     conditions over the step) the closed loop maps into itself through the impact."""
     from .verification import hybrid_rho

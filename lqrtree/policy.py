@@ -74,25 +74,22 @@ class BatchPolicy:
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
         return out
 
-    def _resync(self, idx: np.ndarray, t: np.ndarray, X: np.ndarray, grid: int = 9) -> None:
-        """Enter the post-impact piece at the time since the impact that fits the state best:
-        the impact fell somewhere since the previous sample, and a clock off by one sample
-        period is a large error right after a heel strike."""
-        p_next = self.next_piece[self.piece[idx]]
-        since = np.clip(t[idx] - self.t_prev[idx], 0.0, None)
-        s = np.linspace(0.0, 1.0, grid)
-        taus = self.t0[p_next][:, None] + since[:, None] * s[None]          # (k, grid)
-        saved = self.piece
-        self.piece = np.repeat(p_next, grid)
-        i0, i1, a = self._interp(taus.ravel())
-        self.piece = saved
-        fl = self.fl
-        x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
-        d = self.sys.wrap(np.repeat(X[idx], grid, axis=0) - x0)
-        V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d).reshape(len(idx), grid)
-        best = taus[np.arange(len(idx)), np.argmin(V, axis=1)]
+    #: "resync": an impact restarts the clock at the post-impact piece's start, so phase errors
+    #: never outlive a step; "continue": the clock runs on through the impact (the timing the
+    #: saltation matrix linearises, nominals extended beyond their ends).  Measured on the gait,
+    #: 20 steps at sigma = 0.05, 40 rollouts: resync 0 falls (200 Hz and 1 kHz), continue 1 and 4
+    impact_clock: str = "resync"
+
+    def _resync(self, idx: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
+        """Enter the post-impact piece after an expected impact."""
+        p = self.piece[idx]
+        p_next = self.next_piece[p]
+        if self.impact_clock == "continue":
+            late = (t[idx] + self.offset[idx]) - self.tf[p]
+            self.offset[idx] = self.t0[p_next] + late - t[idx]
+        else:
+            self.offset[idx] = self.t0[p_next] - t[idx]
         self.piece[idx] = p_next
-        self.offset[idx] = best - t[idx]
 
     def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
         """Start each closed loop on the given flat rows (instead of looking the state up)."""
@@ -113,6 +110,19 @@ class BatchPolicy:
         i0 = self.fl["offsets"][p] + g0
         i1 = np.minimum(i0 + 1, self.fl["offsets"][p + 1] - 1)
         return i0, i1, a
+
+    def _nominal(self, tau: np.ndarray):
+        """Rows, weight and nominal state at clock ``tau``; beyond a piece's ends the nominal is
+        extended along its end velocity (an impact that comes late or early is then tracked
+        against the pre-impact motion continued, or the post-impact motion started earlier, which
+        is what the saltation matrix linearises)."""
+        i0, i1, a = self._interp(tau)
+        p = self.piece
+        beyond = tau - np.clip(tau, self.t0[p], self.tf[p])
+        end = np.where(beyond > 0, i1, i0)
+        x0 = (1 - a[:, None]) * self.fl["x0"][i0] + a[:, None] * self.fl["x0"][i1] \
+            + beyond[:, None] * self.fl["xd0"][end]
+        return i0, i1, a, x0
 
     # ---- control ------------------------------------------------------------------------
     def __call__(self, t, X: np.ndarray) -> np.ndarray:
@@ -145,9 +155,8 @@ class BatchPolicy:
             self.piece[done] = self.next_piece[p]
         tau = t + self.offset
         fl = self.fl
-        i0, i1, a = self._interp(tau)
+        i0, i1, a, x0 = self._nominal(tau)
         a2 = a[:, None]
-        x0 = (1 - a2) * fl["x0"][i0] + a2 * fl["x0"][i1]
         d = self.sys.wrap(X - x0)
         S = fl["S"][i0]
         rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
@@ -162,9 +171,8 @@ class BatchPolicy:
                 self.piece[idx] = fl["piece"][r[holds]]
                 self.offset[idx] = fl["t"][r[holds]] - t[idx]
                 tau = t + self.offset
-                i0, i1, a = self._interp(tau)
+                i0, i1, a, x0 = self._nominal(tau)
                 a2 = a[:, None]
-                x0 = (1 - a2) * fl["x0"][i0] + a2 * fl["x0"][i1]
                 d = self.sys.wrap(X - x0)
         u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
         K = (1 - a2[..., None]) * fl["K"][i0] + a2[..., None] * fl["K"][i1]
@@ -220,6 +228,10 @@ class TreeController:
         i0 = int(fl["offsets"][p]) + g0
         i1 = i0 + 1 if G > 1 else i0
         x0 = fl["x0"][i0] + a * (fl["x0"][i1] - fl["x0"][i0])
+        if tau > b.tf[p]:                       # nominal extended as in BatchPolicy._nominal
+            x0 = x0 + (tau - b.tf[p]) * fl["xd0"][i1]
+        elif tau < b.t0[p]:
+            x0 = x0 + (tau - b.t0[p]) * fl["xd0"][i0]
         d = x - x0
         for k in self._wrap:
             d[k] = (d[k] + np.pi) % (2 * np.pi) - np.pi

@@ -80,6 +80,10 @@ class CompassGait(System):
     hybrid = True
     guard_direction = -1
     phase_planes = ((0, 2), (1, 3))
+    #: 1 kHz: the funnels around the gait are thin in the stance angle, and a 7 ms hold already
+    #: moves states across them at heel strike (measured: V after / before up to 8 at 137 Hz,
+    #: 1.2 at 1.4 kHz)
+    control_dt = 0.001
 
     def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
                  b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,
