@@ -119,6 +119,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--animate", metavar="FILE", help="GIF animation of the motion")
     s.add_argument("--json", action="store_true", help="print the result as JSON")
 
+    lc = sub.add_parser("limit-cycle", help="find a walker's limit cycle, its periodic Riccati and funnel")
+    lc.add_argument("--out", required=True, metavar="DIR")
+    lc.add_argument("--system", default="compass-gait", choices=["compass-gait"])
+    lc.add_argument("--step-length", type=_positive_float("--step-length"), default=None, metavar="M",
+                    help="toe-to-toe step length [m] (default 0.35)")
+    lc.add_argument("--speed", type=_positive_float("--speed"), default=None, metavar="M_S",
+                    help="walking speed [m/s] (default 0.4; fixes the period)")
+    lc.add_argument("--free-period", action="store_true", help="leave the period free (minimum effort)")
+    lc.add_argument("--jump", choices=["saltation", "reset"], default="saltation",
+                    help="impact linearisation of the Riccati jump (default saltation)")
+    lc.add_argument("--seed", type=_int("--seed"), default=0)
+
     pl = sub.add_parser("plot", help="funnels and trajectories of the tree, PNG")
     pl.add_argument("dir", metavar="DIR")
     pl.add_argument("--out", required=True, metavar="FILE")
@@ -233,11 +245,57 @@ def cmd_plot(a) -> int:
     return 0
 
 
+def cmd_limit_cycle(a) -> int:
+    from .limit_cycle import GaitOptions, cycle_funnel, find_limit_cycle, periodic_tvlqr
+    from .systems import get_system
+    from .verification import VerifierOptions
+    sys_ = get_system(a.system)
+    opts = GaitOptions(jump=a.jump)
+    if a.step_length is not None:
+        opts.step_length = a.step_length
+    if a.speed is not None:
+        opts.speed = a.speed
+    if a.free_period:
+        opts.speed = None
+    if opts.step_length >= 2 * sys_.l:
+        raise UserError(f"--step-length must be below the leg span {2 * sys_.l:g} m")
+    try:
+        os.makedirs(a.out, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create --out directory {a.out!r}: {exc.strerror}") from None
+    try:
+        cycle = find_limit_cycle(sys_, opts, seed=a.seed)
+    except RuntimeError as exc:
+        raise UserError(f"{exc} (try another --step-length or --speed)") from None
+    sol, info = periodic_tvlqr(sys_, cycle, opts)
+    funnel = {"verifier": "sampling"}
+    try:
+        rho = cycle_funnel(sys_, sol, VerifierOptions(), np.random.default_rng(a.seed))
+        funnel.update(rho_min=float(rho.min()), rho_max=float(rho.max()))
+    except RuntimeError as exc:
+        rho = np.zeros(len(sol.t))
+        funnel.update(failed=str(exc))
+    seg = cycle.trajectory.segments[0]
+    arrays = dict(t=seg.t, x=seg.x, u=seg.u, grid_t=sol.t, S=sol.S, K=sol.K, rho=rho)
+    tmp = os.path.join(a.out, ".limit_cycle.npz.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    os.replace(tmp, os.path.join(a.out, "limit_cycle.npz"))
+    summary = dict(cycle.summary(), system=sys_.name, riccati=info, funnel=funnel)
+    _atomic_json(os.path.join(a.out, "limit_cycle.json"), summary)
+    from .plots import plot_cycle
+    plot_cycle(sys_, sol, rho, os.path.join(a.out, "limit_cycle.png"), title=
+               f"{sys_.name} limit cycle: period {cycle.period:.3f} s, step {cycle.step_length:.2f} m, "
+               f"speed {cycle.speed:.2f} m/s")
+    print(json.dumps(summary))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         a = _parser().parse_args(argv)
         return {"build": cmd_build, "evaluate": cmd_evaluate, "simulate": cmd_simulate,
-                "plot": cmd_plot}[a.command](a)
+                "plot": cmd_plot, "limit-cycle": cmd_limit_cycle}[a.command](a)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -148,3 +148,22 @@ def animate_rollout(tree: Tree, roll, path: str, k: int = 0, fps: int = 25) -> N
     anim = FuncAnimation(fig, update, frames=len(frames), blit=False)
     anim.save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
+
+
+def plot_cycle(sys, sol, rho, path: str, title: str = "") -> None:
+    """The limit cycle in both legs' phase planes (swing red, stance blue), funnel slices shaded."""
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    for (i, j), color in zip(sys.phase_planes, ("tab:red", "tab:blue")):
+        keep = np.nonzero(rho > 0)[0]
+        if len(keep):
+            poly = _slice_polygons(sol.S[keep], rho[keep], sol.x0[keep], i, j)
+            ax.add_collection(PolyCollection(list(poly), facecolors="0.5", edgecolors="none", alpha=0.25))
+        ax.plot(sol.x0[:, i], sol.x0[:, j], color=color, lw=2, label=sys.state_names[i].replace("theta_", ""))
+        ax.plot(sol.x0[::4, i], sol.x0[::4, j], ".", color=color, ms=4)
+    ax.set_xlabel("theta [rad]")
+    ax.set_ylabel("thetadot [rad/s]")
+    ax.legend()
+    ax.set_title(title + ("" if np.any(rho > 0) else "\n(no certified funnel)"), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

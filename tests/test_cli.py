@@ -135,3 +135,9 @@ def test_ctrl_c_saves_a_loadable_partial_tree(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["interrupted"] and not rep["converged"]
     assert tree.n_nodes == rep["nodes"] >= 1
+
+
+def test_limit_cycle_bad_options(tmp_path):
+    _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--step-length", "5"]), "--step-length")
+    _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--speed", "-1"]), "--speed")
+    _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--jump", "magic"]), "magic")
