@@ -141,3 +141,14 @@ def test_limit_cycle_bad_options(tmp_path):
     _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--step-length", "5"]), "--step-length")
     _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--speed", "-1"]), "--speed")
     _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--jump", "magic"]), "magic")
+
+
+def test_build_with_two_workers_is_reproducible(tmp_path):
+    trees = []
+    for k in range(2):
+        out = tmp_path / f"w{k}"
+        res = run(["build", "pendulum", "--out", str(out), "--max-iter", "6", "--seed", "2", "--workers", "2", "--quiet"])
+        assert res.returncode == 0, res.stderr
+        trees.append(load(out).flat())
+    assert len(trees[0]["rho"]) == len(trees[1]["rho"])
+    np.testing.assert_array_equal(trees[0]["x0"], trees[1]["x0"])

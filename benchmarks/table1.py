@@ -1,0 +1,85 @@
+"""The paper's Table I on our own runs: every (system, verifier) cell built under a fixed seed,
+evaluated on 1000 states, next to the paper's numbers (SPEC §7).
+
+    .venv/bin/python benchmarks/table1.py [--quick] [--systems pendulum,cart-pole,compass-gait]
+                                          [--verifiers sos,simulation,sampling]
+
+Writes benchmarks/results/table1.json (rows: system, verifier, samples, nodes, wall_time_s,
+trajopt_share, verify_share, success_fraction, in_funnel_success_fraction, ...) and table1.md.
+--quick uses MAXITER 40 and 200 evaluation states: a check that runs in minutes, not the table.
+A cell that cannot run yet is written with its reason instead of numbers.
+"""
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import RESULTS, git_rev, machine, write_json  # noqa: E402
+
+PAPER = {  # SPEC §7: samples, nodes, planning time
+    ("pendulum", "sos"): ("146", "146", "2 min"),
+    ("pendulum", "simulation"): ("6068", "477", "0.5 h"),
+    ("cart-pole", "simulation"): ("5821", "881", "2 h"),
+    ("compass-gait", "sos"): ("252", "192", "6 h 21 min (23 % collocation, 58 % verification)"),
+}
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--quick", action="store_true")
+ap.add_argument("--systems", default="pendulum,cart-pole,compass-gait")
+ap.add_argument("--verifiers", default="sos,simulation,sampling")
+ap.add_argument("--seed", type=int, default=0)
+a = ap.parse_args()
+max_iter, samples = (40, 200) if a.quick else (500, 1000)
+
+from lqrtree.evaluation import evaluate  # noqa: E402
+from lqrtree.planner import build  # noqa: E402
+from lqrtree.systems import get_system  # noqa: E402
+
+rows = []
+for system in a.systems.split(","):
+    for verifier in a.verifiers.split(","):
+        row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter}
+        paper = PAPER.get((system, verifier))
+        row["paper"] = dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None
+        t0 = time.perf_counter()
+        try:
+            sys_ = get_system(system)
+            if sys_.x_goal is None:
+                raise NotImplementedError("the limit cycle's certified funnel is still open (issue 3)")
+            tree, rep = build(sys_, sys_.build_options(verifier=verifier, seed=a.seed, max_iter=max_iter))
+            out = os.path.join("out", "table1", f"{system}_{verifier}")
+            os.makedirs(out, exist_ok=True)
+            tree.save(os.path.join(out, "tree.npz"))
+            ev = evaluate(tree, samples, 0)
+            tb = rep.time_breakdown_s
+            row.update(samples=rep.samples, nodes=rep.nodes, converged=rep.converged,
+                       wall_time_s=rep.wall_time_s,
+                       trajopt_share=tb["trajopt"] / rep.wall_time_s, verify_share=tb["verify"] / rep.wall_time_s,
+                       success_fraction=ev["success_fraction"], in_funnel_fraction=ev["in_funnel_fraction"],
+                       in_funnel_success_fraction=ev["in_funnel_success_fraction"],
+                       root_only_success_fraction=ev["root_only_success_fraction"], eval_samples=samples)
+        except (NotImplementedError, RuntimeError, ValueError) as exc:
+            row.update(samples=None, nodes=None, wall_time_s=time.perf_counter() - t0, trajopt_share=None,
+                       verify_share=None, success_fraction=None, in_funnel_success_fraction=None,
+                       not_run=f"{type(exc).__name__}: {exc}")
+        rows.append(row)
+        print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "paper"}, flush=True)
+
+name = "table1_quick" if a.quick else "table1"
+write_json(f"{name}.json", rows if not a.quick else {"rows": rows, "machine": machine(), "commit": git_rev()})
+fmt = lambda v, f="{:.3f}": "—" if v is None else (f.format(v) if isinstance(v, float) else str(v))  # noqa: E731
+lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed}; commit {git_rev()})", "",
+         "| system | verifier | samples | nodes | planning time | trajopt share | verify share | success | in-funnel success | paper (samples / nodes / time) |",
+         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+for r in rows:
+    p = r["paper"]
+    paper = f"{p['samples']} / {p['nodes']} / {p['planning_time']}" if p else "—"
+    t = "—" if r.get("not_run") else f"{r['wall_time_s']:.0f} s"
+    lines.append(f"| {r['system']} | {r['verifier']} | {fmt(r['samples'])} | {fmt(r['nodes'])} | {t} | "
+                 f"{fmt(r['trajopt_share'], '{:.0%}')} | {fmt(r['verify_share'], '{:.0%}')} | "
+                 f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | {paper} |"
+                 + (f" <!-- {r['not_run']} -->" if r.get("not_run") else ""))
+with open(os.path.join(RESULTS, f"{name}.md"), "w") as fh:
+    fh.write("\n".join(lines) + "\n")
+print("\n".join(lines))
