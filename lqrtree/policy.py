@@ -59,6 +59,14 @@ class BatchPolicy:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
         inside); states in no funnel get the row with the smallest V / rho."""
         fl = self.fl
+        if len(X) == 1:
+            # one state (the single-loop controller): the tree's box-prefiltered containment test
+            # touches only the rows whose bounding boxes hold it
+            cand = self.tree.containing(X[0])
+            cand = cand[self.allowed[cand]]
+            if len(cand):
+                ratio = self.tree.values(X[0], cand) / fl["rho"][cand]
+                return np.array([cand[np.argmin(fl["tgo"][cand] + 1e-3 * ratio)]])
         rows = np.nonzero(self.allowed)[0]
         out = np.empty(len(X), dtype=int)
         chunk = max(1, 2_000_000 // max(len(rows), 1))

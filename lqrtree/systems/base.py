@@ -119,10 +119,13 @@ class System:
     # ---- helpers shared by every system ------------------------------------------------------
     def wrap(self, dx: np.ndarray) -> np.ndarray:
         """Wrap the periodic (angle) coordinates of a state difference to [-pi, pi)."""
-        if not np.any(self.wrap_mask):
+        idx = np.flatnonzero(self.wrap_mask)
+        if len(idx) == 0:
             return dx
         dx = np.array(dx, dtype=float, copy=True)
-        dx[..., self.wrap_mask] = (dx[..., self.wrap_mask] + np.pi) % (2 * np.pi) - np.pi
+        for k in idx:            # column by column: boolean-mask indexing is several times slower
+            col = dx[..., k]
+            col -= 2 * np.pi * np.floor((col + np.pi) / (2 * np.pi))
         return dx
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
