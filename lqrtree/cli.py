@@ -182,6 +182,8 @@ def cmd_build(a) -> int:
     bar = BuildProgress(a.max_iter, disable=a.quiet)
     try:
         tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save)
+    except NotImplementedError as exc:
+        raise UserError(str(exc)) from None
     finally:
         bar.close()
     if rep.interrupted:

@@ -139,3 +139,15 @@ def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
     conditions over the step) the closed loop maps into itself through the impact."""
     from .verification import hybrid_rho
     return hybrid_rho(sys, sol, sol, None, opts, rng, c_range)
+
+
+def cycle_success(tree, roll, min_steps: int = 10) -> np.ndarray:
+    """SPEC §3 success for a walker: at least ``min_steps`` heel strikes without a fall, and the
+    final state inside the limit cycle's funnel (at some time of the cycle)."""
+    fl = tree.flat()
+    goal_rows = np.nonzero(np.array([tree.pieces[p].node == 0 for p in fl["piece"]]) & (fl["rho"] > 0))[0]
+    x_end = roll.x[:, -1]
+    d = tree.system.wrap(x_end[:, None, :] - fl["x0"][goal_rows][None])
+    V = np.einsum("bki,kij,bkj->bk", d, fl["S"][goal_rows], d)
+    inside = np.any(V <= fl["rho"][goal_rows][None], axis=1) if len(goal_rows) else np.zeros(len(x_end), bool)
+    return (roll.impacts >= min_steps) & ~roll.fallen & inside

@@ -75,7 +75,8 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
     """A tree holding only the goal: the LQR at the fixed point and its region of attraction."""
     if sys.x_goal is None:
-        raise NotImplementedError(f"{sys.name}: limit-cycle goals are built by lqrtree.limit_cycle")
+        raise NotImplementedError(f"{sys.name}: trees around a limit cycle are not available yet; "
+                                  f"`lqrtree limit-cycle --out DIR` finds the gait and its controller")
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
     vo = opts.verifier_options

@@ -156,3 +156,11 @@ def test_controller_inside_drakes_simulator_recovers(walker, cycle, cycle_contro
     pol_b.start_at(np.zeros(1, dtype=int))
     ours = simulate(walker, pol_b, x0[None], 10 * cycle.period, 0.005)
     assert abs(ours.impacts[0] - steps) < 0.5 and not ours.fallen[0]
+
+
+def test_cycle_success_counts_steps_and_the_funnel(walker, cycle, cycle_controller):
+    from lqrtree.limit_cycle import cycle_success
+    tree, sol, _ = cycle_controller
+    roll = _walk(walker, tree, sol.x0[0], 12, cycle.period, 0.0, 2, 0)
+    assert cycle_success(tree, roll).all()               # 12 steps, inside the (unbounded) funnel
+    assert not cycle_success(tree, roll, min_steps=13).any()
