@@ -24,12 +24,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
 from lqrtree.control import lqr, tvlqr  # noqa: E402
-from lqrtree.funnel import ellipsoid_samples  # noqa: E402
 from lqrtree.planner import BuildOptions, goal_tree, verify_branch  # noqa: E402
 from lqrtree.plots import _slice_polygons  # noqa: E402
 from lqrtree.systems import Pendulum  # noqa: E402
 from lqrtree.trajopt import collocate  # noqa: E402
-from lqrtree.verification import _rollout_branch  # noqa: E402
+from lqrtree.verification import end_set_hits  # noqa: E402
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--branches", type=int, default=8)
@@ -64,18 +63,9 @@ while made < a.branches:
     for v, rho in rhos.items():
         area = float(np.sum(np.pi * np.maximum(rho, 0) / np.sqrt(np.linalg.det(sol.S))))
         stats[v]["area"].append(area)
-        G = len(sol.t)
-        k0 = rng.integers(0, G - 1, size=a.states)
-        keep = rho[k0] > 0
-        k0 = k0[keep]
-        if len(k0) == 0:
-            continue
-        X = np.stack([sol.x0[k] + ellipsoid_samples(sol.S[k], rho[k], 1, rng)[0] for k in k0])
-        end = _rollout_branch(sys_, sol, X, k0)[:, -1]
-        d = sys_.wrap(end - sol.x0[-1])
-        Vf = np.einsum("bi,ij,bj->b", d, sol.S[-1], d)
-        stats[v]["ok"] += int(np.sum(Vf <= rho_goal * (1 + 1e-9)))
-        stats[v]["n"] += len(k0)
+        hits = end_set_hits(sys_, sol, rho, rho_goal, a.states, rng)
+        stats[v]["ok"] += int(hits.sum())
+        stats[v]["n"] += len(hits)
 
 base = np.array(stats["sampling"]["area"])
 rows = []

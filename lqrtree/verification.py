@@ -294,3 +294,19 @@ def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray |
             raise RuntimeError("no funnel level passes the impact check")
         best = r
     return best
+
+
+def end_set_hits(sys: System, sol: GridSolution, rho: np.ndarray, rho_final: float, k: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Soundness probe of one branch's funnel: k states drawn uniformly inside it at uniformly
+    random grid times (where rho > 0), simulated without noise along the branch; True where the
+    rollout ends in the end set {V <= rho_final}."""
+    G = len(sol.t)
+    valid = np.nonzero(rho[:G - 1] > 0)[0]
+    if len(valid) == 0:
+        return np.zeros(0, dtype=bool)
+    k0 = valid[rng.integers(0, len(valid), size=k)]
+    X = np.stack([sol.x0[j] + ellipsoid_samples(sol.S[j], rho[j], 1, rng)[0] for j in k0])
+    end = _rollout_branch(sys, sol, X, k0)[:, -1]
+    d = sys.wrap(end - sol.x0[-1])
+    return np.einsum("bi,ij,bj->b", d, sol.S[-1], d) <= rho_final * (1 + 1e-6)

@@ -6,7 +6,7 @@ from lqrtree.funnel import ellipsoid_samples
 from lqrtree.planner import BuildOptions, goal_tree
 from lqrtree.simulation import simulate
 from lqrtree.trajopt import collocate
-from lqrtree.verification import VerifierOptions, _rollout_branch, sampling_rho, simulation_rho
+from lqrtree.verification import VerifierOptions, end_set_hits, sampling_rho, simulation_rho
 
 
 def _goal_hold_rate(sys_, tree, n, rng):
@@ -41,13 +41,7 @@ def _branch(pendulum):
 
 
 def _end_in_set_rate(pendulum, sol, rho, rho_f, rng, n=300):
-    G = len(sol.t)
-    k0 = rng.integers(0, G - 1, size=n)
-    X = np.stack([sol.x0[k] + ellipsoid_samples(sol.S[k], rho[k], 1, rng)[0] for k in k0])
-    paths = _rollout_branch(pendulum, sol, X, k0)
-    d = pendulum.wrap(paths[:, -1] - sol.x0[-1])
-    Vf = np.einsum("bi,ij,bj->b", d, sol.S[-1], d)
-    return np.mean(Vf <= rho_f * (1 + 1e-6))
+    return np.mean(end_set_hits(pendulum, sol, rho, rho_f, n, rng))
 
 
 def test_branch_funnel_sampling_verifier(pendulum, rng):

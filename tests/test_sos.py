@@ -12,7 +12,7 @@ from lqrtree.simulation import simulate
 from lqrtree.systems import Pendulum
 from lqrtree.trajectory import Segment, Trajectory
 from lqrtree.trajopt import collocate
-from lqrtree.verification import VerifierOptions, _rollout_branch, sampling_rho
+from lqrtree.verification import VerifierOptions, end_set_hits, sampling_rho
 
 
 # ------------------------------------------------------------------------------------------
@@ -150,13 +150,7 @@ def branch():
 
 
 def _end_in_set(p, sol, rho, rho_f, rng, n=400):
-    G = len(sol.t)
-    k0 = rng.integers(0, G - 1, size=n)
-    X = np.stack([sol.x0[k] + ellipsoid_samples(sol.S[k], rho[k], 1, rng)[0] for k in k0])
-    paths = _rollout_branch(p, sol, X, k0)
-    d = p.wrap(paths[:, -1] - sol.x0[-1])
-    Vf = np.einsum("bi,ij,bj->b", d, sol.S[-1], d)
-    return Vf <= rho_f * (1 + 1e-6)
+    return end_set_hits(p, sol, rho, rho_f, n, rng)
 
 
 @pytest.mark.parametrize("interpolation", ["exponential", "linear"])
