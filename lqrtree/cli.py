@@ -182,8 +182,8 @@ def cmd_build(a) -> int:
     bar = BuildProgress(a.max_iter, disable=a.quiet)
     try:
         tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save)
-    except NotImplementedError as exc:
-        raise UserError(str(exc)) from None
+    except (NotImplementedError, RuntimeError) as exc:    # e.g. no gait, or no certified cycle funnel
+        raise UserError(str(exc).splitlines()[0]) from None
     finally:
         bar.close()
     if rep.interrupted:
@@ -248,7 +248,7 @@ def cmd_plot(a) -> int:
 
 
 def cmd_limit_cycle(a) -> int:
-    from .limit_cycle import GaitOptions, cycle_funnel, find_limit_cycle, periodic_tvlqr
+    from .limit_cycle import GaitOptions, cycle_funnel, cycle_shape, find_limit_cycle, periodic_tvlqr
     from .systems import get_system
     from .verification import VerifierOptions
     sys_ = get_system(a.system)
@@ -270,13 +270,13 @@ def cmd_limit_cycle(a) -> int:
     except RuntimeError as exc:
         raise UserError(f"{exc} (try another --step-length or --speed)") from None
     sol, info = periodic_tvlqr(sys_, cycle, opts)
-    funnel = {"verifier": "sampling"}
+    shaped = cycle_shape(sys_, sol, jump="resync")
     try:
-        rho = cycle_funnel(sys_, sol, VerifierOptions(), np.random.default_rng(a.seed))
-        funnel.update(rho_min=float(rho.min()), rho_max=float(rho.max()))
+        rho, funnel = cycle_funnel(sys_, shaped, VerifierOptions(), np.random.default_rng([a.seed, 17]))
+        sol = shaped
     except RuntimeError as exc:
         rho = np.zeros(len(sol.t))
-        funnel.update(failed=str(exc))
+        funnel = {"failed": str(exc)}
     seg = cycle.trajectory.segments[0]
     arrays = dict(t=seg.t, x=seg.x, u=seg.u, grid_t=sol.t, S=sol.S, K=sol.K, rho=rho)
     tmp = os.path.join(a.out, ".limit_cycle.npz.tmp")

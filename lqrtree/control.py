@@ -84,6 +84,12 @@ def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str
     Acd = sys.reset_jacobian(x_minus)
     if kind == "reset":
         return Acd
+    if kind == "resync":
+        # the clock restarts at the impact (the policy's default): the time shift is absorbed,
+        # only the state's move onto the guard along f- remains
+        f_minus = sys.f(x_minus, u_minus)
+        dg = sys.guard_gradient(x_minus)
+        return Acd @ (np.eye(len(x_minus)) - np.outer(f_minus, dg) / float(dg @ f_minus))
     if kind != "saltation":
         raise ValueError(f"unknown jump linearisation {kind!r}")
     f_minus = sys.f(x_minus, u_minus)

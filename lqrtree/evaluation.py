@@ -51,7 +51,7 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     t0 = time.perf_counter()
     sys = tree.system
     rng = np.random.default_rng(seed)
-    X0 = sys.eval_region.sample(rng, samples)
+    X0 = sys.sample_states(sys.eval_region, rng, samples)
     inside = np.array([tree.contains(x) for x in X0], dtype=bool)
     ok = np.zeros(samples, dtype=bool)
     ok_root = np.zeros(samples, dtype=bool)

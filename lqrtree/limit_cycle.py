@@ -39,6 +39,10 @@ class GaitOptions:
     riccati_tol: float = 1e-6              #: relative Frobenius change that ends Alg. 1
     riccati_max_iter: int = 200
     jump: str = "saltation"                #: impact linearisation: "saltation" or "reset" (paper)
+    #: the hip torque has no jump at heel strike (u at the end of the step = u at its start): a
+    #: sampled controller holds its input through the impact, and a jump there leaves an O(dt)
+    #: error after every step (measured: V after one step of the nominal 4e-3 at 1 kHz)
+    continuous_torque: bool = True
 
 
 @dataclass
@@ -90,6 +94,10 @@ def find_limit_cycle(sys: System, opts: GaitOptions | None = None, seed: int = 0
         c = float(sys.guard(np.zeros(sys.n)))
         for xi in lay.x_idx[0][1 + int(opts.guard_free_fraction * (len(lay.x_idx[0]) - 2)):-1]:
             prog.AddLinearConstraint(g[None, :], [-c], [np.inf], z[xi])
+        if opts.continuous_torque:
+            u_first, u_last = z[lay.u_idx[0][0]], z[lay.u_idx[0][-1]]
+            for a, b in zip(u_first, u_last):
+                prog.AddLinearEqualityConstraint(np.array([[1.0, -1.0]]), [0.0], [a, b])
 
     res = collocate(sys, None, None, periodic=True, options=co, rng=np.random.default_rng(seed),
                     guess=guess, extra_constraints=extra)
@@ -133,21 +141,181 @@ def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | Non
                 dict(meta or {}))
 
 
+def cycle_shape(sys: System, sol: GridSolution, jump: str = "saltation", decay: float = 0.4,
+                sigma: float = 0.05, angle_diffusion: float = 1e-5, max_iter: int = 200,
+                timing_sigma: float | None = None) -> GridSolution:
+    """The quadratic form of the cycle's funnel: S_V(t) = Sigma(t)^-1, Sigma the periodic covariance
+    of the linearised closed loop (TVLQR gains, the jump at the impact) driven by SPEC's velocity
+    noise ``sigma`` (plus a little ``angle_diffusion`` so that Sigma is never singular), with the
+    deviations weighted by exp(decay * t) so that V decreases at ``decay`` along the linear flow.
+
+    Why not the cost-to-go S: around this gait S is conditioned 4e9 (the stance angle is nearly
+    uncontrollable through the hip), so {V <= rho} is a needle that no level certifies; Sigma is
+    the shape that noise actually explores, conditioned ~1e5.  The gains stay the TVLQR's."""
+    t = sol.t
+    G, n = len(t), sys.n
+    h = t[1] - t[0]
+    A, B = sys.jacobians(sol.x0, sol.u0)
+    Acl = A - B @ sol.K + 0.5 * decay * np.eye(n)
+    J = jump_matrix(sys, sol.x0[-1], sol.u0[-1], jump, u_plus=sol.u0[0])
+    W = np.diag([angle_diffusion] * (n // 2) + [sigma ** 2] * (n - n // 2))
+    # a sampled controller knows the strike time only to within a sample: the post-impact state
+    # is off the nominal along the flow by that much (and without this term the resync jump would
+    # leave Sigma(0+) singular: every post-impact state lies on the guard)
+    ts = sys.control_dt if timing_sigma is None else timing_sigma
+    Wt = ts ** 2 * np.outer(sol.xd0[0], sol.xd0[0]) + 1e-9 * np.eye(n)
+
+    def rhs(P, M):
+        return M @ P + P @ M.T + W
+
+    P0 = np.eye(n) * 1e-3
+    for _ in range(max_iter):
+        P = P0.copy()
+        out = [P]
+        for k in range(G - 1):
+            M0, M1 = Acl[k], Acl[k + 1]
+            Mm = 0.5 * (M0 + M1)
+            k1 = rhs(P, M0); k2 = rhs(P + 0.5 * h * k1, Mm)
+            k3 = rhs(P + 0.5 * h * k2, Mm); k4 = rhs(P + h * k3, M1)
+            P = P + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            out.append(P)
+        new = J @ P @ J.T + Wt
+        change = np.linalg.norm(new - P0) / np.linalg.norm(P0)
+        P0 = new
+        if change < 1e-10:
+            break
+    else:
+        raise RuntimeError("the cycle's covariance did not converge (closed loop not stable at this decay)")
+    Sig = np.array(out)
+    Sig = 0.5 * (Sig + np.swapaxes(Sig, 1, 2))
+    S = np.linalg.inv(Sig)
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    Sig_dot = Acl @ Sig + Sig @ np.swapaxes(Acl, 1, 2) + W - decay * Sig
+    return GridSolution(sol.t, sol.x0, sol.u0, sol.xd0, S, -S @ Sig_dot @ S, sol.K)
+
+
+def return_map_ok(sys: System, sol: GridSolution, c: float, opts, rng: np.random.Generator,
+                  stride: int = 3, per_start: int = 24, debug: bool = False,
+                  after_fraction: float = 0.5) -> tuple[bool, dict]:
+    """Does the closed loop map the cycle funnel {V <= c} into itself through the next impact?
+
+    States on the boundary and inside the funnel at every ``stride``-th grid time are run, under
+    the tree policy's own impact handling (impact seen from the state stream, clock re-synchronised),
+    until a short while after their next heel strike; each must strike once, not fall, and be
+    inside the funnel at its clock then.  A sampled certificate of the return map, not a proof."""
+    from .funnel import boundary_points, ellipsoid_samples, unit_directions
+    from .policy import BatchPolicy
+    from .simulation import simulate
+    G = len(sol.t)
+    T = sol.t[-1] - sol.t[0]
+    starts = np.arange(0, G - 1, stride)
+    X, k0 = [], []
+    for k in starts:
+        nb = per_start * 2 // 3
+        pts = np.concatenate([boundary_points(sol.S[k], c, unit_directions(sys.n, nb, rng)[2 * sys.n:]),
+                              ellipsoid_samples(sol.S[k], c, per_start - nb + 2 * sys.n, rng)])
+        X.append(sol.x0[k] + pts)
+        k0.append(np.full(len(pts), k))
+    X, k0 = np.concatenate(X), np.concatenate(k0)
+    keep = sys.admissible(X)
+    X, k0 = X[keep], k0[keep]
+    tree = cycle_tree(sys, sol, np.full(G, c))
+    pol = BatchPolicy(tree, relookup=False)
+    pol.reset(len(X))
+    pol.start_at(k0)
+    dt = sys.control_dt
+    after = after_fraction * T
+    duration = 1.2 * T + after
+    roll = simulate(sys, pol, X, duration, dt)
+    first = np.array([ts[0] if ts else np.inf for ts in roll.impact_times])
+    struck = np.isfinite(first) & (first + after <= roll.t[-1])
+    e = np.where(struck, np.round((np.where(struck, first, 0) + after) / dt).astype(int), 0)
+    e = np.minimum(e, len(roll.t) - 1)
+    xe = roll.x[np.arange(len(X)), e]
+    tau = roll.t[e] - first              # the clock the policy re-synchronised at the strike
+    g = np.clip(tau / (sol.t[1] - sol.t[0]), 0, G - 2)
+    i0 = g.astype(int)
+    a = (g - i0)[:, None]
+    x0 = (1 - a) * sol.x0[i0] + a * sol.x0[i0 + 1]
+    d = sys.wrap(xe - x0)
+    V = np.einsum("bi,bij,bj->b", d, sol.S[i0], d)
+    # exactly one heel strike before the check (a second one within `after` would be a stumble)
+    n_before = np.array([sum(1 for s in ts if s <= roll.t[ee]) for ts, ee in zip(roll.impact_times, e)])
+    ok = struck & ~roll.fallen & (n_before == 1) & (V <= c)
+    if debug:
+        return ok, dict(k0=k0, V=V, struck=struck, fallen=roll.fallen, n_before=n_before, X=X)
+    return bool(ok.all()), {"states": int(len(X)), "failed": int((~ok).sum()),
+                            "max_V_over_c": float(np.max(np.where(struck, V, np.inf)) / c)}
+
+
 def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
-                 c_range: tuple[float, float] = (1e-6, 1e2)) -> np.ndarray:
-    """rho^l(t) of the limit cycle: the largest level at the end of the step whose funnel (sampling
-    conditions over the step) the closed loop maps into itself through the impact."""
-    from .verification import hybrid_rho
-    return hybrid_rho(sys, sol, sol, None, opts, rng, c_range)
+                 levels: tuple[float, ...] = (0.1, 0.05, 0.025, 0.012, 0.006)) -> tuple[np.ndarray, dict]:
+    """rho^l of the limit cycle on the funnel shape ``sol.S`` (see :func:`cycle_shape`): the
+    largest of ``levels`` whose constant funnel :func:`return_map_ok` certifies on two independent
+    draws of states.  A scan, not a bisection: below ~5e-3 the 1 kHz hold's own error after a step
+    is no longer small against the level, so passing is not monotone in the level."""
+    tried = []
+    for c in levels:
+        ok, info = return_map_ok(sys, sol, c, opts, rng)
+        if ok:
+            ok, info = return_map_ok(sys, sol, c, opts, rng)
+        tried.append({"level": c, "passed": bool(ok), **info})
+        if ok:
+            return np.full(len(sol.t), c), {"level": c, "verifier": "return-map sampling",
+                                             "method": "largest passing level of a scan", "tried": tried}
+    raise RuntimeError(f"the cycle's funnel fails its return-map check at every level down to {levels[-1]:g}")
+
+
+def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0):
+    """Everything the tree needs of its goal: the gait, its controller (Alg. 1) and its verified
+    funnel.  Returns (limit cycle, funnel grid with the funnel's shape as S, rho, info)."""
+    from .verification import VerifierOptions
+    gait = gait or GaitOptions()
+    cycle = find_limit_cycle(sys, gait, seed=seed)
+    sol, info = periodic_tvlqr(sys, cycle, gait)
+    shaped = cycle_shape(sys, sol, jump="resync")
+    rho, finfo = cycle_funnel(sys, shaped, verifier_options or VerifierOptions(),
+                              np.random.default_rng([seed, 17]))
+    return cycle, shaped, rho, {"riccati": info, "funnel": finfo, **cycle.summary()}
 
 
 def cycle_success(tree, roll, min_steps: int = 10) -> np.ndarray:
     """SPEC §3 success for a walker: at least ``min_steps`` heel strikes without a fall, and the
-    final state inside the limit cycle's funnel (at some time of the cycle)."""
-    fl = tree.flat()
-    goal_rows = np.nonzero(np.array([tree.pieces[p].node == 0 for p in fl["piece"]]) & (fl["rho"] > 0))[0]
+    final state inside the limit cycle's funnel at the time of the cycle that best fits it (found
+    by a fine scan, then Newton steps along the nominal's velocity: the funnel is thin enough along
+    the flow that a millisecond off reads as outside)."""
+    from .policy import _hermite
+    goal = tree.pieces[0]
+    sol = goal.sol
+    G = len(sol.t)
+    h = sol.t[1] - sol.t[0]
+    T = sol.t[-1] - sol.t[0]
+    fl = {"x0": sol.x0, "xd0": sol.xd0}
+
+    def nominal(tau):
+        """Nominal state, velocity, S and rho at cycle times tau in [0, 1.1 T] (extended past the
+        end along the end velocity: a late strike, tracked as the policy does)."""
+        g = np.clip(tau / h, 0, G - 1 - 1e-9)
+        i0 = g.astype(int)
+        a = g - i0
+        x0 = _hermite(fl, i0, i0 + 1, a, h)
+        late = np.maximum(tau - T, 0.0)
+        x0 = x0 + late[:, None] * sol.xd0[-1]
+        xd = (1 - a)[:, None] * sol.xd0[i0] + a[:, None] * sol.xd0[i0 + 1]
+        near = np.where(a < 0.5, i0, i0 + 1)
+        return x0, xd, sol.S[near], (1 - a) * goal.rho[i0] + a * goal.rho[i0 + 1]
+
     x_end = roll.x[:, -1]
-    d = tree.system.wrap(x_end[:, None, :] - fl["x0"][goal_rows][None])
-    V = np.einsum("bki,kij,bkj->bk", d, fl["S"][goal_rows], d)
-    inside = np.any(V <= fl["rho"][goal_rows][None], axis=1) if len(goal_rows) else np.zeros(len(x_end), bool)
+    grid = np.linspace(0, 1.1 * T, 8 * G)
+    xg = nominal(grid)[0]
+    d2 = np.sum((x_end[:, None, :] - xg[None]) ** 2, axis=2)
+    tau = grid[np.argmin(d2, axis=1)]
+    for _ in range(3):
+        x0, xd, S, rho = nominal(tau)
+        d = x_end - x0
+        tau = np.clip(tau + np.einsum("bi,bij,bj->b", xd, S, d) /
+                      np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12), 0, 1.1 * T)
+    x0, _, S, rho = nominal(tau)
+    d = tree.system.wrap(x_end - x0)
+    inside = np.einsum("bi,bij,bj->b", d, S, d) <= rho
     return (roll.impacts >= min_steps) & ~roll.fallen & inside

@@ -18,6 +18,7 @@ import numpy as np
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
 from .systems import System, get_system
+from .trajectory import Trajectory
 from .trajopt import CollocationOptions, collocate
 from .tree import Piece, Tree
 from . import verification as ver
@@ -43,6 +44,9 @@ class BuildOptions:
     substeps: int = 4
     #: False connects covered samples too (dense trees for benchmarks; not Alg. 2)
     skip_covered: bool = True
+    #: limit-cycle goals: a branch ends this far [s] ahead (along the tree) of the nearest row,
+    #: since a walker cannot stop at the point nearest to it
+    lead_s: float = 0.3
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -75,8 +79,12 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
     """A tree holding only the goal: the LQR at the fixed point and its region of attraction."""
     if sys.x_goal is None:
-        raise NotImplementedError(f"{sys.name}: trees around a limit cycle are not available yet; "
-                                  f"`lqrtree limit-cycle --out DIR` finds the gait and its controller")
+        # a limit cycle: one piece that hands over to itself through the impact; its funnel is
+        # certified on the return map (lqrtree.limit_cycle), whatever the branches' verifier
+        from .limit_cycle import cycle_tree, goal_cycle
+        _, shaped, rho, info = goal_cycle(sys, verifier_options=opts.verifier_options,
+                                          seed=int(rng.integers(2**31)))
+        return cycle_tree(sys, shaped, rho, {"goal": info})
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
     vo = opts.verifier_options
@@ -94,12 +102,14 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
 
 
 def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np.ndarray,
-           x_s: np.ndarray, seed, opts: BuildOptions) -> Extension:
+           x_s: np.ndarray, seed, opts: BuildOptions, links: dict | None = None) -> Extension:
     """Try to connect sample ``x_s`` to the tree given by its rows (x0, S, rho) — a snapshot.
 
     Returns the new branch (TVLQR grid and verified rho) ending at the nearest row, or the
     reason it failed.  Never raises for planning failures.
     """
+    if links is not None:
+        return _extend_hybrid(sys, x0, S, rho, rows, x_s, seed, opts, links)
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - x0)
@@ -130,7 +140,107 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
 def _snapshot(tree: Tree):
     fl = tree.flat()
     rows = np.nonzero(fl["rho"] > 0)[0]
-    return fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows
+    snap = (fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows)
+    if not tree.system.hybrid:
+        return snap
+    # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
+    links = {"offsets": fl["offsets"], "t": fl["t"], "x0": fl["x0"], "u0": fl["u0"], "xd0": fl["xd0"],
+             "S": fl["S"], "rho": fl["rho"],
+             "next_piece": np.array([p.next_piece for p in tree.pieces]),
+             "next_index": np.array([p.next_index for p in tree.pieces]),
+             "impact": np.array([p.impact for p in tree.pieces])}
+    return snap + (links,)
+
+
+def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
+    """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed
+    piece by piece, impacts crossed), stopping early rather than crossing a second impact."""
+    offs = links["offsets"]
+    piece = int(np.searchsorted(offs, row, side="right") - 1)
+    path, impacts, left, r = [], 0, lead, row
+    while True:
+        end = offs[piece + 1] - 1
+        t_end = links["t"][end]
+        if links["t"][r] + left <= t_end:
+            target = r + int(np.searchsorted(links["t"][r:end + 1], links["t"][r] + left))
+            target = min(target, end)
+            path.append((r, target))
+            return target, path, impacts
+        path.append((r, end))
+        if not links["impact"][piece] or impacts >= max_impacts:
+            # a branch's end (its parent's funnel slice) or a second impact: plan to here
+            return end, path, impacts
+        left -= t_end - links["t"][r]
+        impacts += int(links["impact"][piece])
+        nxt = int(links["next_piece"][piece])
+        r = offs[nxt] + int(links["next_index"][piece])
+        piece = nxt
+
+
+def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
+    """An initial guess that walks: the tree's own motion along ``path`` (one segment per piece
+    passed), offset by the sample's deviation fading out over the first segment."""
+    from .trajectory import Segment, Trajectory
+    segs, t0 = [], 0.0
+    for i, (a, b) in enumerate(path):
+        idx = np.arange(a, b + 1)
+        if len(idx) < 2:
+            idx = np.array([a, a])
+        t = links["t"][idx] - links["t"][idx[0]] + t0
+        if t[-1] <= t[0]:
+            t = t0 + np.linspace(0, 0.02, len(idx))
+        X = links["x0"][idx].copy()
+        if i == 0:
+            X += (1 - (t - t[0]) / (t[-1] - t[0]))[:, None] * sys.wrap(x_s - X[0])[None]
+        U = links["u0"][idx]
+        segs.append(Segment(t, X, U, sys.f(X, U)))
+        t0 = t[-1]
+    return Trajectory(segs)
+
+
+def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions, links) -> Extension:
+    """A walker's extension: nearest row by V / rho, a target ``opts.lead_s`` ahead of it along the
+    tree, hybrid collocation through the impacts on the way (none or one; impact time free), the
+    tree's motion as the first guess, TVLQR with the jump, and the funnels verified backwards —
+    through the impact by :func:`lqrtree.verification.hybrid_rho`."""
+    from dataclasses import replace
+    rng = np.random.default_rng(seed)
+    tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
+    d = sys.wrap(x_s - x0)
+    ratio = np.einsum("ki,kij,kj->k", d, S, d) / rho
+    j = int(rows[int(np.argmin(ratio))])
+    target, path, impacts = _advance(links, j, opts.lead_s)
+    if links["rho"][target] <= 0:
+        return Extension(False, "target outside the verified tree", timings=tm)
+    t = time.perf_counter()
+    guess = _tree_guess(sys, links, path, x_s)
+    copt = replace(opts.collocation, fallback=False)
+    res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=copt, rng=rng,
+                    guess=guess, abort=_STOP.is_set)
+    tm["trajopt"] = time.perf_counter() - t
+    if not res.success:
+        return Extension(False, f"collocation failed ({res.status})", timings=tm)
+    t = time.perf_counter()
+    sols = tvlqr(sys, res.trajectory, links["S"][target], substeps=opts.substeps, jump=opts.jump)
+    tm["tvlqr"] = time.perf_counter() - t
+    t = time.perf_counter()
+    vo = opts.verifier_options
+    try:
+        rhos = [None] * len(sols)
+        rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng)
+        for i in range(len(sols) - 2, -1, -1):
+            if not rhos[i + 1][0] > vo.rho_floor:
+                break
+            rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
+                                     (vo.rho_floor, 1e3 * float(rhos[i + 1][0])))
+    except Exception as exc:
+        tm["verify"] = time.perf_counter() - t
+        return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
+    tm["verify"] = time.perf_counter() - t
+    if any(r is None for r in rhos) or not rhos[0][0] > vo.rho_floor:
+        return Extension(False, "verified funnel is empty at the sample", timings=tm)
+    # the start must hold the sample itself (collocation starts there exactly)
+    return Extension(True, "added", sols, rhos, int(target), tm)
 
 
 @dataclass
@@ -168,7 +278,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     tv = time.perf_counter()
     tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
     rep.time_breakdown_s["verify"] += time.perf_counter() - tv
-    tree.meta = {"build_options": opts.to_json(), "system_description": sys.describe()}
+    tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
     streak = 0
     if checkpoint is not None:          # the goal alone is already a usable tree
         _finish(rep, t_start)
@@ -190,7 +300,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
                and not _STOP.is_set()):
             batch = []
             while len(batch) < opts.workers and rep.samples < opts.max_samples:
-                x_s = sys.sample_region.sample(rng)
+                x_s = sys.sample_states(sys.sample_region, rng)
                 rep.samples += 1
                 if opts.skip_covered and tree.contains(x_s):
                     rep.samples_inside += 1
@@ -202,7 +312,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             if not batch:
                 continue
             snap = _snapshot(tree)
-            results = pool.map(extend, [(sys, *snap, x_s, sd, opts) for x_s, sd in batch])
+            links = snap[4:]             # only walkers' snapshots carry the tree's links
+            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, *links) for x_s, sd in batch])
             if _STOP.is_set():
                 break                    # the batch was cut short: its results do not count
             for (x_s, _), ext in zip(batch, results):
@@ -210,7 +321,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
                     rep.time_breakdown_s[k] += v
                 # a branch planned against the snapshot is still valid: the tree only grows
                 if ext.success and not (opts.skip_covered and tree.contains(x_s)):
-                    tree.add_node(ext.sols, ext.rhos, ext.parent_row)
+                    tree.add_node(ext.sols, ext.rhos, ext.parent_row,
+                                  impacts=[True] * (len(ext.sols) - 1))
                     streak = 0
                 elif ext.success:
                     rep.samples_inside += 1

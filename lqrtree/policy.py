@@ -12,12 +12,25 @@ import numpy as np
 from .tree import Tree
 
 
+def _hermite(fl: dict, i0, i1, a, h):
+    """Nominal state between grid rows by cubic Hermite interpolation (the rows' states and
+    velocities): linear interpolation errs by ~h^2 |x''| / 8, which a walker's thin funnels (S up
+    to 1e5) would read as leaving the funnel."""
+    a = np.asarray(a, float)[..., None]
+    h = np.asarray(h, float)[..., None]
+    h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
+    h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
+    return h00 * fl["x0"][i0] + h10 * h * fl["xd0"][i0] + h01 * fl["x0"][i1] + h11 * h * fl["xd0"][i1]
+
+
 class BatchPolicy:
     """Vectorised tree policy over B closed loops."""
 
     #: a closed loop leaves the funnel it follows only once V > (1 + margin) * rho there: short
     #: excursions past a boundary (integration, interpolation) do not make it hop between funnels
     relookup_margin: float = 1.0
+    #: shortest time between two look-ups of one closed loop that is outside its funnel [s]
+    relookup_period_s: float = 0.02
 
     def __init__(self, tree: Tree, root_only: bool = False, relookup: bool = True,
                  relookup_margin: float | None = None):
@@ -54,6 +67,8 @@ class BatchPolicy:
         self.offset = np.zeros(batch)
         self.x_prev = np.full((batch, self.sys.n), np.nan)
         self.t_prev = np.zeros(batch)
+        self.u_prev = np.zeros((batch, self.sys.m))
+        self.last_lookup = np.full(batch, -np.inf)
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
@@ -87,16 +102,31 @@ class BatchPolicy:
     #: saltation matrix linearises, nominals extended beyond their ends).  Measured on the gait,
     #: 20 steps at sigma = 0.05, 40 rollouts: resync 0 falls (200 Hz and 1 kHz), continue 1 and 4
     impact_clock: str = "resync"
+    #: hybrid systems: feed forward the nominal input this fraction of a sample interval ahead
+    feedforward_lead: float = 0.5
+
+    def _impact_time(self, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """When the impact seen at samples t_prev -> t happened: the last pre-impact state's guard
+        value over its rate (input held), clipped to the sample interval.  Restarting the clock at
+        the sample instead would leave a phase error of up to one sample period, which the thin
+        funnels around a gait do not forgive."""
+        xp = self.x_prev[idx]
+        g = self.sys.guard(xp)
+        rate = np.einsum("bi,bi->b", self.sys.guard_gradient(xp), self.sys.f(xp, self.u_prev[idx]))
+        tp = self.t_prev[idx]
+        dt = np.where(rate < 0, -g / np.where(rate < 0, rate, -1.0), t[idx] - tp)
+        return np.clip(tp + dt, tp, t[idx])
 
     def _resync(self, idx: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
         """Enter the post-impact piece after an expected impact."""
         p = self.piece[idx]
         p_next = self.next_piece[p]
+        t_imp = self._impact_time(idx, t)
         if self.impact_clock == "continue":
-            late = (t[idx] + self.offset[idx]) - self.tf[p]
-            self.offset[idx] = self.t0[p_next] + late - t[idx]
+            late = (t_imp + self.offset[idx]) - self.tf[p]
+            self.offset[idx] = self.t0[p_next] + late - t_imp
         else:
-            self.offset[idx] = self.t0[p_next] - t[idx]
+            self.offset[idx] = self.t0[p_next] - t_imp
         self.piece[idx] = p_next
 
     def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
@@ -107,7 +137,30 @@ class BatchPolicy:
     def _enter(self, which: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
         r = self.lookup(X[which])
         self.piece[which] = self.fl["piece"][r]
-        self.offset[which] = self.fl["t"][r] - t[which]
+        self.offset[which] = self.entry_clock(X[which], r) - t[which]
+
+    def entry_clock(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Clock on row r's piece at which to start tracking state X: the row's time, refined for
+        hybrid systems between grid rows by Newton steps along the nominal's velocity (a walker's
+        funnels are thin along the flow)."""
+        fl = self.fl
+        tau = fl["t"][r].astype(float)
+        if not self.hybrid:
+            return tau
+        keep = self.piece
+        self.piece = fl["piece"][r]
+        try:
+            p = self.piece
+            for _ in range(2):
+                i0, i1, a, x0 = self._nominal(tau)
+                xd = (1 - a)[:, None] * fl["xd0"][i0] + a[:, None] * fl["xd0"][i1]
+                S = fl["S"][r]
+                d = self.sys.wrap(X - x0)
+                step = np.einsum("bi,bij,bj->b", xd, S, d) / np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12)
+                tau = np.clip(tau + np.clip(step, -self.h[p], self.h[p]), self.t0[p], self.tf[p])
+        finally:
+            self.piece = keep
+        return tau
 
     def _interp(self, tau: np.ndarray):
         p = self.piece
@@ -128,8 +181,7 @@ class BatchPolicy:
         p = self.piece
         beyond = tau - np.clip(tau, self.t0[p], self.tf[p])
         end = np.where(beyond > 0, i1, i0)
-        x0 = (1 - a[:, None]) * self.fl["x0"][i0] + a[:, None] * self.fl["x0"][i1] \
-            + beyond[:, None] * self.fl["xd0"][end]
+        x0 = _hermite(self.fl, i0, i1, a, self.h[p]) + beyond[:, None] * self.fl["xd0"][end]
         return i0, i1, a, x0
 
     # ---- control ------------------------------------------------------------------------
@@ -147,7 +199,10 @@ class BatchPolicy:
                 if len(idx):
                     self._resync(idx, t, X)
                 new = new | (hit & ~expected)
+        hold = np.zeros(len(X))
         if self.hybrid:
+            known = np.all(np.isfinite(self.x_prev), axis=1)
+            hold = np.where(known, np.clip(t - self.t_prev, 0.0, None), 0.0)
             self.x_prev = X.copy()
             self.t_prev = t.copy()
         if new.any():
@@ -169,7 +224,11 @@ class BatchPolicy:
         S = fl["S"][i0]
         rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
+        # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
+        # the whole tree; doing it at every sample made walker evaluations ten times slower)
+        outside &= t - self.last_lookup >= self.relookup_period_s
         if self.relookup and outside.any():
+            self.last_lookup[outside] = t[outside]
             # left the current funnel (noise, a push): switch if another funnel holds the state
             r = self.lookup(X[outside])
             d_new = self.sys.wrap(X[outside] - fl["x0"][r])
@@ -182,9 +241,20 @@ class BatchPolicy:
                 i0, i1, a, x0 = self._nominal(tau)
                 a2 = a[:, None]
                 d = self.sys.wrap(X - x0)
-        u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
         K = (1 - a2[..., None]) * fl["K"][i0] + a2[..., None] * fl["K"][i1]
-        return self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
+        if self.hybrid:
+            # the input is held until the next sample: feed forward the nominal input of the
+            # middle of that interval (taken as long as the last one), not of its start; this
+            # takes the O(dt) lag of a zero-order hold off the nominal (measured on the gait at
+            # 1 kHz: V after one step of the nominal 4e-3 without, far below with)
+            j0, j1, b = self._interp(tau + self.feedforward_lead * hold)
+            u0 = (1 - b[:, None]) * fl["u0"][j0] + b[:, None] * fl["u0"][j1]
+        else:
+            u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
+        u = self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
+        if self.hybrid:
+            self.u_prev = u
+        return u
 
 
 class TreeController:
@@ -206,12 +276,14 @@ class TreeController:
         self._offset = 0.0
         self._x_prev = None
         self._t_prev = 0.0
+        self._u_prev = np.zeros(len(self._umin))
+        self._last_lookup = -np.inf
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
-        r = int(b.lookup(x[None])[0])
-        self._p = int(b.fl["piece"][r])
-        self._offset = float(b.fl["t"][r]) - t
+        r = b.lookup(x[None])
+        self._p = int(b.fl["piece"][r[0]])
+        self._offset = float(b.entry_clock(x[None], r)[0]) - t
 
     def _rows(self, t: float, x: np.ndarray):
         b, fl = self._b, self._b.fl
@@ -235,7 +307,13 @@ class TreeController:
             g0, a = 0, 0.0
         i0 = int(fl["offsets"][p]) + g0
         i1 = i0 + 1 if G > 1 else i0
-        x0 = fl["x0"][i0] + a * (fl["x0"][i1] - fl["x0"][i0])
+        if G > 1:
+            a2, a3 = a * a, a * a * a
+            hp = b.h[p]
+            x0 = ((2 * a3 - 3 * a2 + 1) * fl["x0"][i0] + (a3 - 2 * a2 + a) * hp * fl["xd0"][i0]
+                  + (-2 * a3 + 3 * a2) * fl["x0"][i1] + (a3 - a2) * hp * fl["xd0"][i1])
+        else:
+            x0 = fl["x0"][i0]
         if tau > b.tf[p]:                       # nominal extended as in BatchPolicy._nominal
             x0 = x0 + (tau - b.tf[p]) * fl["xd0"][i1]
         elif tau < b.t0[p]:
@@ -249,11 +327,15 @@ class TreeController:
         x = np.asarray(x, dtype=float)
         t = float(t)
         b = self._b
+        hold = 0.0
         if b.hybrid:
+            if self._x_prev is not None:
+                hold = max(t - self._t_prev, 0.0)
             if self._p >= 0 and b.sys.impact_detected(self._x_prev, x):
                 if b.impact[self._p]:
                     # the batch policy's re-synchronisation, on a one-element batch
                     b.piece, b.offset, b.t_prev = np.array([self._p]), np.array([self._offset]), np.array([self._t_prev])
+                    b.x_prev, b.u_prev = self._x_prev[None], self._u_prev[None]
                     b._resync(np.array([0]), np.array([t]), x[None])
                     self._p, self._offset = int(b.piece[0]), float(b.offset[0])
                 else:
@@ -265,7 +347,9 @@ class TreeController:
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if self._b.relookup and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho:
+        if (self._b.relookup and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho
+                and t - self._last_lookup >= self._b.relookup_period_s):
+            self._last_lookup = t
             # pushed out of the funnel being tracked: take another one if it holds the state
             r = int(self._b.lookup(x[None])[0])
             dn = self._b.sys.wrap(x - fl["x0"][r])
@@ -273,9 +357,23 @@ class TreeController:
                 self._p = int(fl["piece"][r])
                 self._offset = float(fl["t"][r]) - t
                 i0, i1, a, d = self._rows(t, x)
-        u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
         K = fl["K"][i0] + a * (fl["K"][i1] - fl["K"][i0])
-        return np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
+        if b.hybrid and hold > 0:
+            # BatchPolicy's mid-interval feed-forward
+            tau = t + self._offset + b.feedforward_lead * hold
+            p = self._p
+            G = b.G[p]
+            g = min(max((tau - b.t0[p]) / b.h[p], 0.0), G - 1.0) if G > 1 else 0.0
+            j0 = min(int(g), max(G - 2, 0))
+            w = g - j0 if G > 1 else 0.0
+            j0 += int(fl["offsets"][p])
+            j1 = j0 + 1 if G > 1 else j0
+            u0 = fl["u0"][j0] + w * (fl["u0"][j1] - fl["u0"][j0])
+        else:
+            u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
+        u = np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
+        self._u_prev = u
+        return u
 
     @property
     def piece(self) -> int:

@@ -239,6 +239,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         X = A.x0[k0] + np.concatenate([
             ellipsoid_samples(A.S[k0], rhoA[k0], M // 2, rng),
             boundary_points(A.S[k0], rhoA[k0], unit_directions(sys.n, M - M // 2 - 2 * sys.n, rng))])
+        X = X[sys.admissible(X)]          # a foot below the ground is no state to certify
         pol = BatchPolicy(mini, relookup=False)
         pol.reset(len(X))
         pol.start_at(np.full(len(X), fl["offsets"][0] + k0))

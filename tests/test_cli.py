@@ -152,7 +152,3 @@ def test_build_with_two_workers_is_reproducible(tmp_path):
         trees.append(load(out).flat())
     assert len(trees[0]["rho"]) == len(trees[1]["rho"])
     np.testing.assert_array_equal(trees[0]["x0"], trees[1]["x0"])
-
-
-def test_build_compass_gait_says_what_is_missing(tmp_path):
-    _one_line_error(run(["build", "compass-gait", "--out", str(tmp_path / "cg"), "--quiet"]), "limit cycle")

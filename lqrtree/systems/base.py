@@ -92,6 +92,21 @@ class System:
         """True where the state is a fall (cannot recover); shape (...,)."""
         return np.zeros(np.shape(x)[:-1], dtype=bool)
 
+    def admissible(self, x: np.ndarray) -> np.ndarray:
+        """False where a state cannot physically occur (a walker's swing foot below the ground in
+        front of it); regions are sampled and funnels probed only at admissible states."""
+        return np.ones(np.shape(x)[:-1], dtype=bool)
+
+    def sample_states(self, region: Box, rng: np.random.Generator, k: int | None = None) -> np.ndarray:
+        """Uniform samples of the admissible part of ``region`` (rejection)."""
+        if k is None:
+            return self.sample_states(region, rng, 1)[0]
+        out = np.empty((0, len(region.low)))
+        while len(out) < k:
+            X = region.sample(rng, max(k - len(out), 1))
+            out = np.concatenate([out, X[self.admissible(X)]])
+        return out[:k]
+
     #: a state that the demo (`make demo`) simulates from
     demo_x0: tuple[float, ...] = ()
     #: (i, j) coordinate pairs of the phase-plane figures

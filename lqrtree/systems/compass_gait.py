@@ -69,8 +69,8 @@ class CompassGait(System):
     Q, R:
         TVLQR weights (defaults diag(10, 10, 1, 1) and [[15]], the paper's).
     sample_region, eval_region:
-        placeholder default: the box +-(0.5, 0.5, 2.5, 2.5) (rad, rad/s) around the origin; to be
-        refined around the limit cycle.
+        default: the gait's bounding box :attr:`CYCLE_BOX` grown by 0.2 rad and 1.5 rad/s; only
+        admissible states (swing foot not below the ground in front) are drawn.
     """
 
     name = "compass-gait"
@@ -84,6 +84,15 @@ class CompassGait(System):
     #: moves states across them at heel strike (measured: V after / before up to 8 at 137 Hz,
     #: 1.2 at 1.4 kHz)
     control_dt = 0.001
+    #: bounding box of the default gait (lqrtree.limit_cycle.GaitOptions: 0.35 m at 0.4 m/s),
+    #: [sw, st, swd, std]; the documented regions are this box grown by REGION_MARGIN (SPEC §2:
+    #: every state within 0.2 rad and 1.5 rad/s of the cycle).  A test keeps it in step.
+    CYCLE_BOX = (np.array([-0.75, -0.18, -2.65, 0.05]), np.array([0.18, 0.18, 3.70, 1.20]))
+    REGION_MARGIN = np.array([0.2, 0.2, 1.5, 1.5])
+    collocation_defaults = {"knots": 15, "duration_bounds": (0.02, 1.5), "timeout_s": 10.0,
+                            "retries": 0, "fallback": False, "major_iterations": 200,
+                            "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
+    eval_horizon_s = 9.5
 
     def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
                  b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,
@@ -100,8 +109,7 @@ class CompassGait(System):
         self.u_max = np.array([self.torque_limit])
         self.Q = np.diag([10.0, 10.0, 1.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
         self.R = np.array([[15.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
-        half = np.array([0.5, 0.5, 2.5, 2.5])
-        default_box = Box(-half, half)
+        default_box = Box(self.CYCLE_BOX[0] - self.REGION_MARGIN, self.CYCLE_BOX[1] + self.REGION_MARGIN)
         self.sample_region = default_box if sample_region is None else sample_region
         self.eval_region = self.sample_region if eval_region is None else eval_region
         self.x_goal = None
@@ -203,6 +211,10 @@ class CompassGait(System):
         """Only a swing leg in front (th_sw < th_st) strikes; this excludes the foot scuff."""
         x = np.asarray(x, dtype=float)
         return x[..., 0] < x[..., 1]
+
+    def admissible(self, x):
+        """The swing foot is not below the ground in front of the walker (past the guard)."""
+        return ~(self.guard_active(x) & (self.guard(x) < 0))
 
     def _velocity_map(self, c):
         """W(c) = (T+)^-1 T- and dW/dc, shapes (..., 2, 2); rows [swd+, std+], cols [swd-, std-]."""

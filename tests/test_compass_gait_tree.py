@@ -1,0 +1,119 @@
+"""The walker's tree: the cycle's certified funnel, admissible states, impact timing, and a small
+tree grown around the gait whose funnels keep their promise."""
+import numpy as np
+import pytest
+
+from lqrtree.limit_cycle import cycle_success, cycle_tree, goal_cycle, return_map_ok
+from lqrtree.funnel import ellipsoid_samples
+from lqrtree.policy import BatchPolicy
+from lqrtree.simulation import simulate
+from lqrtree.systems import get_system
+from lqrtree.verification import VerifierOptions
+
+
+@pytest.fixture(scope="module")
+def walker():
+    return get_system("compass-gait")
+
+
+@pytest.fixture(scope="module")
+def goal(walker):
+    return goal_cycle(walker, seed=0)
+
+
+def test_region_holds_the_gait_with_specs_margins(walker, goal):
+    cycle, shaped, rho, info = goal
+    x = cycle.trajectory.segments[0].x
+    lo, hi = walker.sample_region.low, walker.sample_region.high
+    assert np.all(x.min(0) - [0.2, 0.2, 1.5, 1.5] >= lo - 1e-9)
+    assert np.all(x.max(0) + [0.2, 0.2, 1.5, 1.5] <= hi + 1e-9)
+
+
+def test_only_admissible_states_are_drawn(walker):
+    X = walker.sample_states(walker.eval_region, np.random.default_rng(0), 2000)
+    assert len(X) == 2000 and walker.admissible(X).all()
+    below = np.array([-0.1, 0.2, 0.0, 0.0])          # swing in front, toe under the ground
+    assert walker.guard_active(below) and walker.guard(below) < 0 and not walker.admissible(below)
+
+
+def test_policy_restarts_its_clock_at_the_strike_not_the_sample(walker, goal):
+    _, shaped, rho, _ = goal
+    tree = cycle_tree(walker, shaped, rho)
+    pol = BatchPolicy(tree, relookup=False)
+    pol.reset(1)
+    pol.start_at(np.array([60]))
+    x0 = shaped.x0[60:61].copy()
+    dt = 0.001
+    roll = simulate(walker, pol, x0, 0.6, dt)
+    t_imp = roll.impact_times[0][0]
+    assert roll.impacts[0] == 1
+    # the clock after the strike reads the time since the strike (to well under one sample)
+    clock = roll.t[-1] + pol.offset[0]
+    assert abs(clock - (roll.t[-1] - t_imp)) < 0.05 * dt
+
+
+def test_cycle_funnel_is_certified_and_sound(walker, goal):
+    _, shaped, rho, info = goal
+    c = info["funnel"]["level"]
+    assert info["funnel"]["verifier"] == "return-map sampling"
+    assert 1e-3 < c < 1.0 and np.allclose(rho, c)
+    ok, rep = return_map_ok(walker, shaped, c, VerifierOptions(), np.random.default_rng(123))
+    assert ok, rep
+    # soundness: states drawn inside the funnel at random times walk 10 steps and end inside it
+    rng = np.random.default_rng(5)
+    k = rng.integers(0, len(shaped.t) - 1, 150)
+    X = np.stack([shaped.x0[j] + ellipsoid_samples(shaped.S[j], c, 1, rng)[0] for j in k])
+    keep = walker.admissible(X)
+    X, k = X[keep], k[keep]
+    tree = cycle_tree(walker, shaped, rho)
+    pol = BatchPolicy(tree)
+    pol.reset(len(X))
+    pol.start_at(k)
+    roll = simulate(walker, pol, X, 9.5, walker.control_dt)
+    assert cycle_success(tree, roll).mean() >= 0.99
+
+
+@pytest.fixture(scope="module")
+def small_tree(walker):
+    from lqrtree.planner import build
+    opts = walker.build_options(max_iter=12, seed=1)
+    tree, rep = build(walker, opts)
+    return tree, rep
+
+
+def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker, tmp_path):
+    import lqrtree
+    tree, rep = small_tree
+    assert rep.nodes == tree.n_nodes >= 1 and rep.samples >= 12
+    assert tree.meta["goal"]["funnel"]["verifier"] == "return-map sampling"
+    path = tmp_path / "tree.npz"
+    tree.save(str(path))
+    back = lqrtree.load(str(path))
+    np.testing.assert_array_equal(back.flat()["rho"], tree.flat()["rho"])
+    # states drawn inside every funnel of the tree (random rows) walk 10 steps into the cycle
+    fl = tree.flat()
+    rng = np.random.default_rng(3)
+    rows = rng.choice(np.nonzero(fl["rho"] > 0)[0], 120)
+    X = np.stack([fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0] for r in rows])
+    X = X[walker.admissible(X)]
+    X = X[[tree.contains(x) for x in X]]
+    from lqrtree.evaluation import rollouts, goal_success
+    ok = goal_success(tree, rollouts(tree, X))
+    assert len(X) >= 50 and ok.mean() >= 0.98
+
+
+def test_single_state_controller_matches_the_batch_policy_on_a_walker(small_tree, walker):
+    tree, _ = small_tree
+    from lqrtree.policy import BatchPolicy
+    ctrl = tree.controller()
+    pol = BatchPolicy(tree)
+    x = tree.pieces[0].sol.x0[30] + np.array([0.002, -0.001, 0.02, 0.01])
+    ctrl.reset(); pol.reset(1)
+    dt = walker.control_dt
+    from lqrtree.simulation import _step_hybrid
+    xs = x.copy()
+    for k in range(1200):                    # through at least one heel strike
+        u1 = ctrl(k * dt, xs)
+        u2 = pol(k * dt, xs[None])[0]
+        assert np.allclose(u1, u2, atol=1e-9), k
+        xs = _step_hybrid(walker, xs[None], u1[None], dt)[0][0]
