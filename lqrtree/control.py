@@ -44,6 +44,32 @@ def _riccati_rhs(S, A, B, Q, Rinv):
     return -(Q - SB @ Rinv @ SB.T + S @ A + A.T @ S)
 
 
+#: h * (stiffness estimate) above which a Riccati grid step is cut into inner steps (RK4's real-axis
+#: stability limit is 2.79)
+_RK4_STIFF = 2.0
+
+
+def _riccati_inner(sys: System, seg: Segment, S1: np.ndarray, t0: float, t1: float, steps: int,
+                   Q, Rinv) -> np.ndarray:
+    """S(t0) from S(t1) by ``steps`` RK4 steps backwards (the dynamics' A, B at the inner times)."""
+    ts = np.linspace(t1, t0, steps + 1)
+    tm = 0.5 * (ts[:-1] + ts[1:])
+    x_all, u_all = seg(np.concatenate([ts, tm]))
+    A_all, B_all = sys.jacobians(x_all, u_all)
+    A, Am = A_all[:steps + 1], A_all[steps + 1:]
+    B, Bm = B_all[:steps + 1], B_all[steps + 1:]
+    h = (t1 - t0) / steps
+    S = S1
+    for i in range(steps):
+        k1 = _riccati_rhs(S, A[i], B[i], Q, Rinv)
+        k2 = _riccati_rhs(S - 0.5 * h * k1, Am[i], Bm[i], Q, Rinv)
+        k3 = _riccati_rhs(S - 0.5 * h * k2, Am[i], Bm[i], Q, Rinv)
+        k4 = _riccati_rhs(S - h * k3, A[i + 1], B[i + 1], Q, Rinv)
+        S = S - h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        S = 0.5 * (S + S.T)
+    return S
+
+
 def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None,
                   substeps: int = 4) -> GridSolution:
     """Backward Riccati on one segment from ``S(t_f) = S_final`` (classical RK4, uniform grid)."""
@@ -63,6 +89,14 @@ def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None
     S[-1] = S_final
     for k in range(G - 2, -1, -1):
         Sk = S[k + 1]
+        # the Riccati equation linearised in S is a Lyapunov operator with the closed loop
+        # A - B R^-1 B' S, whose eigenvalues reach 2 |A_cl|; where h times that passes RK4's
+        # stability limit (near-uncontrollable stretches make S large) the interval is cut into
+        # inner RK4 steps, elsewhere the grid step is used as it is
+        lam = 2.0 * np.linalg.norm(A[k + 1] - B[k + 1] @ Rinv @ B[k + 1].T @ Sk, 2)
+        if h * lam > _RK4_STIFF:
+            S[k] = _riccati_inner(sys, seg, Sk, t[k], t[k + 1], int(np.ceil(h * lam)), Q, Rinv)
+            continue
         k1 = _riccati_rhs(Sk, A[k + 1], B[k + 1], Q, Rinv)
         k2 = _riccati_rhs(Sk - 0.5 * h * k1, Am[k], Bm[k], Q, Rinv)
         k3 = _riccati_rhs(Sk - 0.5 * h * k2, Am[k], Bm[k], Q, Rinv)

@@ -93,6 +93,58 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
     return Tree(sys, [Piece(sol, np.array([rho, rho]), 0, next_piece=0, next_index=0, stationary=True)])
 
 
+def alternative_starts(sys: System, start: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
+    """The start with one wrapped angle shifted by a full turn, the shorter way round first: the
+    same physical state, whose straight-line guess to the target goes round the other side."""
+    out = []
+    for i in np.flatnonzero(sys.wrap_mask):
+        first = 1.0 if start[i] <= target[i] else -1.0
+        for sign in (first, -first):
+            alt = np.array(start, dtype=float, copy=True)
+            alt[i] += sign * 2 * np.pi
+            out.append(alt)
+    return out
+
+
+def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray, S_end: np.ndarray,
+                       rho_end: float) -> tuple[list[GridSolution], float]:
+    """The closed-loop rollout (RK4 on the TVLQR grid, saturated TVLQR about the collocation
+    solution, gains and nominal linear between grid points) as the nominal, with its TVLQR.
+
+    Its grid states satisfy xdot = f(x, u) exactly, so the verifier sees no drift of the nominal
+    from the interpolant's defects.  It ends a little off the connection point: the end level
+    shrinks to (sqrt(rho_end) - |x_end - target|_S)^2, whose ellipsoid (same S) lies inside the
+    parent's.  One continuous segment only (fixed-point trees)."""
+    from .trajectory import Segment, Trajectory
+    sol = sols[0]
+    G = len(sol.t)
+    X = np.empty_like(sol.x0)
+    U = np.empty_like(sol.u0)
+    X[0] = sol.x0[0]
+    x = X[0].copy()
+    for k in range(G - 1):
+        h = sol.t[k + 1] - sol.t[k]
+
+        def fcl(xx, a):
+            x0 = (1 - a) * sol.x0[k] + a * sol.x0[k + 1]
+            u0 = (1 - a) * sol.u0[k] + a * sol.u0[k + 1]
+            Kk = (1 - a) * sol.K[k] + a * sol.K[k + 1]
+            u = sys.saturate(u0 - Kk @ sys.wrap(xx - x0))
+            return sys.f(xx, u), u
+
+        k1, U[k] = fcl(x, 0.0)
+        k2, _ = fcl(x + 0.5 * h * k1, 0.5)
+        k3, _ = fcl(x + 0.5 * h * k2, 0.5)
+        k4, _ = fcl(x + h * k3, 1.0)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        X[k + 1] = x
+    U[-1] = sys.saturate(sol.u0[-1] - sol.K[-1] @ sys.wrap(X[-1] - sol.x0[-1]))
+    miss = sys.wrap(X[-1] - target)
+    shrunk = max(0.0, np.sqrt(rho_end) - np.sqrt(max(float(miss @ S_end @ miss), 0.0))) ** 2
+    seg = Segment(sol.t.copy(), X, U, sys.f(X, U))
+    return tvlqr(sys, Trajectory([seg]), S_end, substeps=1), shrunk
+
+
 def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np.ndarray,
            x_s: np.ndarray, seed, opts: BuildOptions) -> Extension:
     """Try to connect sample ``x_s`` to the tree given by its rows (x0, S, rho) — a snapshot.
@@ -109,15 +161,29 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     start = target + sys.wrap(x_s - target)
     t = time.perf_counter()
     res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=_STOP.is_set)
+    if not res.success and opts.collocation.alternative_windings:
+        for alt in alternative_starts(sys, start, target):
+            if _STOP.is_set():
+                break
+            res = collocate(sys, alt, target, options=opts.collocation, rng=rng, abort=_STOP.is_set)
+            if res.success:
+                break
     tm["trajopt"] = time.perf_counter() - t
     if not res.success:
         return Extension(False, f"collocation failed ({res.status})", timings=tm)
     t = time.perf_counter()
     sols = tvlqr(sys, res.trajectory, S[j], substeps=opts.substeps, jump=opts.jump)
+    rho_end = float(rho[j])
+    if opts.collocation.closed_loop_nominal:
+        # the rollout's end misses the connection point a little; where that would cost more
+        # than 3/4 of the end level, the collocation solution itself is verified instead
+        cl_sols, cl_rho = consistent_nominal(sys, sols, target, S[j], rho_end)
+        if cl_rho >= 0.25 * rho_end:
+            sols, rho_end = cl_sols, cl_rho
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     try:
-        r = verify_branch(sys, sols[0], float(rho[j]), opts, rng)
+        r = verify_branch(sys, sols[0], rho_end, opts, rng)
     except Exception as exc:  # a numerically failed program rejects the branch, not the build
         tm["verify"] = time.perf_counter() - t
         return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)

@@ -44,6 +44,14 @@ class CollocationOptions:
     guess_input_scale: float = 1.0
     #: optional (low, high) bounds on every knot's state (e.g. keep a walker's legs below horizontal)
     state_bounds: tuple | None = None
+    #: after a failed connection, the planner tries the same start once more per wrapped angle
+    #: and direction with that angle shifted by +-2 pi (the same physical state, planned the other
+    #: way round the circle: a straight-line guess through the other side)
+    alternative_windings: bool = False
+    #: replace the solution by the closed-loop rollout of the true dynamics under its TVLQR before
+    #: the funnel is verified (the interpolant's defects between knots, which the verifier sees as
+    #: a drift of the nominal, are gone); the planner shrinks the end level by the end-point miss
+    closed_loop_nominal: bool = False
 
 
 @dataclass

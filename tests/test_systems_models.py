@@ -53,9 +53,12 @@ def test_cart_pole_registry_and_defaults():
     assert sys.n == 4 and sys.m == 1
     np.testing.assert_array_equal(sys.wrap_mask, [False, True, False, False])
     np.testing.assert_array_equal(sys.x_goal, [0.0, np.pi, 0.0, 0.0])
-    np.testing.assert_array_equal(sys.u_max, [30.0])
-    np.testing.assert_array_equal(sys.u_min, [-30.0])
-    np.testing.assert_array_equal(sys.Q, np.diag([10.0, 10.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(sys.u_max, [100.0])
+    np.testing.assert_array_equal(sys.u_min, [-100.0])
+    np.testing.assert_array_equal(sys.Q, np.diag([0.1, 10.0, 0.1, 1.0]))
+    np.testing.assert_array_equal(sys.R, [[0.003]])
+    col = sys.build_options().collocation
+    assert col.alternative_windings and col.closed_loop_nominal and col.knots == 31
     np.testing.assert_array_equal(sys.sample_region.high, [1.0, np.pi, 2.0, 4.0])
     # the upright goal is an equilibrium
     np.testing.assert_allclose(sys.f(sys.x_goal, sys.u_goal), 0.0, atol=1e-14)

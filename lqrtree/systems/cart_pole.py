@@ -24,22 +24,47 @@ class CartPole(System):
     Parameters
     ----------
     force_limit:
-        symmetric bound on the cart force, u in [-force_limit, force_limit] N (default 30 N: enough
-        to swing up from rest in a few pumps while keeping the problem genuinely underactuated).
+        symmetric bound on the cart force, u in [-force_limit, force_limit] N.  Default 100 N
+        (about 0.9 g on the 11 kg cart).  Why: with 30 N the 10 kg cart catches the pole only
+        close to upright and a swing-up takes several pumps; collocations from most of the region
+        failed and a 900 s build was far from converged.  At 100 N the swing-up from any state of
+        the region fits in at most 3 s, and the problem stays underactuated (the pole is moved
+        only through the cart).
     Q, R:
-        LQR weights (defaults diag(10, 10, 1, 1) and [[1]]).
+        LQR weights, default Q = diag(0.1, 10, 0.1, 1), R = 0.003 (also the collocation's
+        integral u'Ru).  Why: the verified funnels' volume depends on them by orders of
+        magnitude.  Measured, the goal's verified region of attraction over the region's
+        volume (4000 states): 0 of 4000 with Q = diag(10, 10, 1, 1), R = 1 (its funnel is
+        0.01 wide across theta/thetadot); 15.8 % with the default; 25-sample mini-trees covered
+        0 %, 7 % (R = 0.01), 22 % (Q = diag(1, 10, 0.1, 1), R = 0.01) and 56 % (default).  A
+        light weight on the cart position lets the balancing controller bring the cart back
+        slowly instead of spending the force on it.
     sample_region, eval_region:
         boxes over [x, theta, xdot, thetadot]; default [-1, 1] m x [-pi, pi] x [-2, 2] m/s x
-        [-4, 4] rad/s for both (theta wrapped).
+        [-4, 4] rad/s for both (theta wrapped): the whole circle of pole angles, the cart
+        within 1 m of the track centre.
+
+    Planning defaults (:attr:`collocation_defaults`): 31 knots, duration in [0.5, 3] s, time
+    weight 100 (swing-ups as fast as the force allows, not minimum-effort 8 s ones), random
+    initial inputs within 10 % of the range (full-range noise makes SNOPT report local
+    infeasibility at once), no retry and no IPOPT fall-back (measured: neither rescued a failed
+    solve), the other winding of theta tried after a failure (20 region states to the goal at
+    100 N: 9 solved the nearest way round, 19 one way or the other), and the closed-loop rollout
+    as the verified nominal (the interpolant's defects between knots, up to 4 rad/s^2 with 21
+    knots over 5 s, emptied half the funnels: 20 connections to the goal, 31 knots, R = 1:
+    19 verified with it, 9 without).
     """
 
     name = "cart-pole"
     n, m = 4, 1
     state_names = ("x", "theta", "xdot", "thetadot")
     input_names = ("f",)
+    collocation_defaults = dict(knots=31, duration_bounds=(0.5, 3.0), time_weight=100.0,
+                                guess_input_scale=0.1, retries=0, fallback=False,
+                                alternative_windings=True, closed_loop_nominal=True)
 
     def __init__(self, mass_cart: float = 10.0, mass_pole: float = 1.0, length: float = 0.5,
-                 gravity: float = 9.81, force_limit: float = 30.0,
+                 gravity: float = 9.81, force_limit: float = 100.0,
                  Q: np.ndarray | None = None, R: np.ndarray | None = None,
                  sample_region: Box | None = None, eval_region: Box | None = None):
         self.mass_cart, self.mass_pole = float(mass_cart), float(mass_pole)
@@ -48,8 +73,8 @@ class CartPole(System):
         self.wrap_mask = np.array([False, True, False, False])
         self.u_min = np.array([-self.force_limit])
         self.u_max = np.array([self.force_limit])
-        self.Q = np.diag([10.0, 10.0, 1.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
-        self.R = np.array([[1.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
+        self.Q = np.diag([0.1, 10.0, 0.1, 1.0]) if Q is None else np.asarray(Q, dtype=float)
+        self.R = np.array([[0.003]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
         default_box = Box(np.array([-1.0, -np.pi, -2.0, -4.0]), np.array([1.0, np.pi, 2.0, 4.0]))
         self.sample_region = default_box if sample_region is None else sample_region
         self.eval_region = self.sample_region if eval_region is None else eval_region
