@@ -35,12 +35,14 @@ def write_json(name: str, obj) -> str:
 
 
 def build_and_evaluate(system: str, verifier: str | None, seed: int, max_iter: int, samples: int,
-                       out_dir: str, eval_seed: int = 0, workers: int = 1, noise: float = 0.0) -> dict:
+                       out_dir: str, eval_seed: int = 0, workers: int = 1, noise: float = 0.0,
+                       time_limit_s: float | None = None) -> dict:
     from lqrtree.evaluation import evaluate
     from lqrtree.planner import build
     from lqrtree.systems import get_system
     sys_ = get_system(system)
-    opts = sys_.build_options(verifier=verifier, seed=seed, max_iter=max_iter, workers=workers)
+    opts = sys_.build_options(verifier=verifier, seed=seed, max_iter=max_iter, workers=workers,
+                              time_limit_s=time_limit_s)
     tree, rep = build(sys_, opts)
     os.makedirs(out_dir, exist_ok=True)
     tree.save(os.path.join(out_dir, "tree.npz"))

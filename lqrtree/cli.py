@@ -98,6 +98,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after this many consecutive covered-or-failed samples (default 500)")
     b.add_argument("--workers", type=_positive_int("--workers"), default=1,
                    help="worker processes for extensions (default 1)")
+    b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None, metavar="S",
+                   help="stop after S seconds of wall time even if not converged (default: none)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
@@ -173,7 +175,8 @@ def cmd_build(a) -> int:
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
-    opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers)
+    opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
+                              time_limit_s=a.time_limit)
 
     def save(tree, rep):
         tree.save(os.path.join(out, "tree.npz"))

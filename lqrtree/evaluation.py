@@ -50,7 +50,9 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     """The report of SPEC §3 ``evaluate``."""
     t0 = time.perf_counter()
     sys = tree.system
-    rng = np.random.default_rng(seed)
+    # a stream of its own: with default_rng(seed) a build and an evaluation of the same seed
+    # would draw the same states, and the evaluation would test the build's own samples
+    rng = np.random.default_rng([seed, 0xE7A1])
     X0 = sys.sample_states(sys.eval_region, rng, samples)
     inside = np.array([tree.contains(x) for x in X0], dtype=bool)
     ok = np.zeros(samples, dtype=bool)

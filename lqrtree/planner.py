@@ -36,6 +36,8 @@ class BuildOptions:
     seed: int = 0
     max_iter: int = 500          #: stop after this many consecutive covered-or-failed samples
     max_samples: int = 100_000   #: hard cap on samples drawn
+    #: stop (not converged) after this many seconds of wall time; None: no limit
+    time_limit_s: float | None = None
     max_nodes: int = 5_000
     workers: int = 1
     collocation: CollocationOptions = field(default_factory=CollocationOptions)
@@ -363,6 +365,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
+               and (opts.time_limit_s is None or time.perf_counter() - t_start < opts.time_limit_s)
                and not _STOP.is_set()):
             batch = []
             while len(batch) < opts.workers and rep.samples < opts.max_samples:

@@ -93,6 +93,8 @@ class CompassGait(System):
                             "retries": 0, "fallback": False, "major_iterations": 200,
                             "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
     eval_horizon_s = 9.5
+    #: the gait's post-impact state with its velocities pushed (+0.34, +0.06) rad/s (`make demo`)
+    demo_x0 = (0.1759, -0.1759, 0.6, 0.8)
 
     def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
                  b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,

@@ -1,6 +1,10 @@
-"""Issue 2 acceptance: `lqrtree build pendulum` (defaults, seed 0) and `evaluate --samples 1000`.
+"""Acceptance runs of issues 2 and 3: `lqrtree build SYSTEM` (defaults) and `evaluate`.
 
-    .venv/bin/python benchmarks/pendulum.py [--verifier V] [--seed N]
+    .venv/bin/python benchmarks/acceptance.py --system pendulum|cart-pole|compass-gait
+        [--verifier V] [--seed N] [--samples N] [--workers N] [--time-limit S]
+
+Writes benchmarks/results/<system>_<verifier>_seed<N>.json (build report, evaluation, machine,
+commit).  --time-limit stops a build that has not converged by then (reported as such).
 """
 import argparse
 import os
@@ -16,15 +20,19 @@ ap.add_argument("--seed", type=int, default=0)
 ap.add_argument("--max-iter", type=int, default=500)
 ap.add_argument("--samples", type=int, default=1000)
 ap.add_argument("--workers", type=int, default=1)
+ap.add_argument("--time-limit", type=float, default=None)
 a = ap.parse_args()
 res = build_and_evaluate(a.system, a.verifier, a.seed, a.max_iter, a.samples,
-                         os.path.join("out", "bench", a.system), workers=a.workers)
+                         os.path.join("out", "bench", a.system), workers=a.workers,
+                         time_limit_s=a.time_limit)
 b, e = res["build"], res["evaluate"]
+tb = b["time_breakdown_s"]
 print(f"{a.system} build: verifier {b['verifier']}, seed {b['seed']}, converged {b['converged']}, "
       f"{b['samples']} samples, {b['nodes']} nodes, {b['wall_time_s']:.1f} s wall "
-      f"(trajopt {b['time_breakdown_s']['trajopt']:.1f} s, verify {b['time_breakdown_s']['verify']:.1f} s)")
+      f"(trajopt {tb['trajopt']:.1f} s, tvlqr {tb['tvlqr']:.1f} s, verify {tb['verify']:.1f} s); "
+      f"failures {b['failure_reasons']}")
 print(f"{a.system} evaluate ({e['samples']} samples, seed {e['seed']}): success {e['success_fraction']:.4f}, "
       f"in funnel {e['in_funnel_fraction']:.4f}, in-funnel success {e['in_funnel_success_fraction']:.4f}, "
       f"root only {e['root_only_success_fraction']:.4f}, {e['wall_time_s']:.1f} s")
-res.update(machine=machine(), commit=git_rev())
+res.update(machine=machine(), commit=git_rev(), time_limit_s=a.time_limit, workers=a.workers)
 print("wrote", write_json(f"{a.system}_{b['verifier']}_seed{a.seed}.json", res))
