@@ -57,6 +57,13 @@ class BatchPolicy:
         if root_only:
             allowed = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
         self.allowed = allowed & (fl["rho"] > 0)
+        # where no funnel holds the state: the least V/rho row of any funnel ("nearest"), or of
+        # the goal's ("goal"), as the system documents (measured per system)
+        goal_rows = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
+        self.out_allowed = self.allowed & (goal_rows if getattr(self.sys, "outside_fallback", "nearest") == "goal"
+                                           else True)
+        if not self.out_allowed.any():
+            self.out_allowed = self.allowed
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
@@ -93,7 +100,7 @@ class BatchPolicy:
             inside = ratio <= 1.0
             score = np.where(inside, fl["tgo"][rows][None] + 1e-3 * ratio, np.inf)
             best_in = np.argmin(score, axis=1)
-            best_out = np.argmin(ratio, axis=1)
+            best_out = np.argmin(np.where(self.out_allowed[rows][None], ratio, np.inf), axis=1)
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
         return out
 

@@ -117,3 +117,14 @@ def test_single_state_controller_matches_the_batch_policy_on_a_walker(small_tree
         u2 = pol(k * dt, xs[None])[0]
         assert np.allclose(u1, u2, atol=1e-9), k
         xs = _step_hybrid(walker, xs[None], u1[None], dt)[0][0]
+
+
+def test_states_in_no_funnel_follow_the_gaits_own_controller(small_tree, walker):
+    tree, _ = small_tree
+    from lqrtree.policy import BatchPolicy
+    pol = BatchPolicy(tree)
+    X = walker.sample_states(walker.eval_region, np.random.default_rng(9), 200)
+    outside = np.array([not tree.contains(x) for x in X])
+    rows = pol.lookup(X[outside])
+    assert outside.sum() > 100
+    assert all(tree.pieces[p].node == 0 for p in tree.flat()["piece"][rows])

@@ -116,6 +116,10 @@ class System:
         """Draw the system in state x on a matplotlib axis (animations)."""
         raise NotImplementedError(f"{self.name} has no drawing")
 
+    #: which funnel the policy follows from a state that no funnel holds: "nearest" (least V/rho
+    #: of all) or "goal" (least V/rho of the goal's own funnel, i.e. the goal controller)
+    outside_fallback: str = "nearest"
+
     #: documented planning defaults (see :meth:`build_options`)
     default_verifier: str = "sampling"
     collocation_defaults: dict = {}

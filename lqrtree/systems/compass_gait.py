@@ -93,6 +93,9 @@ class CompassGait(System):
                             "retries": 0, "fallback": False, "major_iterations": 200,
                             "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
     eval_horizon_s = 9.5
+    #: from states in no funnel the gait's own controller does better than the nearest branch
+    #: (500 states of a 28-node tree: success 0.084 with the gait's TVLQR, 0.034 with the nearest)
+    outside_fallback = "goal"
     #: the gait's post-impact state with its velocities pushed (+0.34, +0.06) rad/s (`make demo`)
     demo_x0 = (0.1759, -0.1759, 0.6, 0.8)
 
