@@ -28,7 +28,8 @@ def write_json(name: str, obj) -> str:
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, name)
     with open(path + ".tmp", "w") as fh:
-        json.dump(obj, fh, indent=2, default=float)
+        from lqrtree.evaluation import json_safe
+        json.dump(json_safe(obj), fh, indent=2, default=float)
         fh.write("\n")
     os.replace(path + ".tmp", path)
     return path

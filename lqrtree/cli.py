@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from .evaluation import json_safe
+
 
 class UserError(Exception):
     """A mistake in the command's input: reported as one line, exit status 2."""
@@ -204,7 +206,7 @@ def cmd_evaluate(a) -> int:
     tree = _load(a.dir)
     res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet)
     if a.json:
-        print(json.dumps(res))
+        print(json.dumps(json_safe(res), allow_nan=False))
     else:
         for k, v in res.items():
             print(f"{k:28s} {v}")
@@ -234,7 +236,7 @@ def cmd_simulate(a) -> int:
         animate_rollout(tree, roll, a.animate)
         res["animation"] = a.animate
     if a.json:
-        print(json.dumps(res))
+        print(json.dumps(json_safe(res), allow_nan=False))
     else:
         for k, v in res.items():
             print(f"{k:20s} {v}")

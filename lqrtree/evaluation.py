@@ -17,6 +17,17 @@ from .simulation import simulate
 from .tree import Tree
 
 
+def json_safe(obj):
+    """NaN (e.g. an in-funnel success rate over no in-funnel states) is not JSON: null instead."""
+    if isinstance(obj, float) and obj != obj:
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def default_horizon(tree: Tree) -> float:
     tgo = float(np.max(tree.flat()["tgo"])) if len(tree.pieces) else 0.0
     return max(tree.system.eval_horizon_s, tgo + tree.system.settle_s + 1.0)
