@@ -4,6 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 SYSTEM ?= pendulum
+BUILD_ARGS ?=
 
 .PHONY: setup demo test clean
 
@@ -16,7 +17,7 @@ $(BIN)/lqrtree: pyproject.toml
 setup: $(BIN)/lqrtree
 
 demo: setup
-	$(BIN)/lqrtree build $(SYSTEM) --out $(OUT)/$(SYSTEM)
+	$(BIN)/lqrtree build $(SYSTEM) --out $(OUT)/$(SYSTEM) $(BUILD_ARGS)
 	$(BIN)/lqrtree evaluate $(OUT)/$(SYSTEM) --samples 1000 --seed 0 | tee $(OUT)/$(SYSTEM)/evaluate.txt
 	$(BIN)/lqrtree plot $(OUT)/$(SYSTEM) --out $(OUT)/$(SYSTEM)/tree.png
 	$(BIN)/lqrtree simulate $(OUT)/$(SYSTEM) --x0 $$($(BIN)/python -c "import lqrtree.systems as s; print(','.join(map(str, s.get_system('$(SYSTEM)').demo_x0)))") \

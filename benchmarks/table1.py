@@ -29,6 +29,10 @@ ap.add_argument("--quick", action="store_true")
 ap.add_argument("--systems", default="pendulum,cart-pole,compass-gait")
 ap.add_argument("--verifiers", default="sos,simulation,sampling")
 ap.add_argument("--seed", type=int, default=0)
+ap.add_argument("--time-limit", type=float, default=None,
+                help="stop each build after this many seconds (the row then says converged: false)")
+ap.add_argument("--merge", action="store_true",
+                help="keep the rows of the existing table for the cells not run now")
 a = ap.parse_args()
 max_iter, samples = (40, 200) if a.quick else (500, 1000)
 
@@ -45,9 +49,10 @@ for system in a.systems.split(","):
         t0 = time.perf_counter()
         try:
             sys_ = get_system(system)
-            if sys_.x_goal is None:
-                raise NotImplementedError("the limit cycle's certified funnel is still open (issue 3)")
-            tree, rep = build(sys_, sys_.build_options(verifier=verifier, seed=a.seed, max_iter=max_iter))
+            if sys_.hybrid and verifier == "sos":
+                raise NotImplementedError("SoS through impacts (the jump condition) is still open (issue 4)")
+            tree, rep = build(sys_, sys_.build_options(verifier=verifier, seed=a.seed, max_iter=max_iter,
+                                                       time_limit_s=a.time_limit))
             out = os.path.join("out", "table1", f"{system}_{verifier}")
             os.makedirs(out, exist_ok=True)
             tree.save(os.path.join(out, "tree.npz"))
@@ -67,6 +72,14 @@ for system in a.systems.split(","):
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "paper"}, flush=True)
 
 name = "table1_quick" if a.quick else "table1"
+if a.merge and not a.quick and os.path.exists(os.path.join(RESULTS, "table1.json")):
+    import json
+    with open(os.path.join(RESULTS, "table1.json")) as fh:
+        old = json.load(fh)
+    done = {(r["system"], r["verifier"]) for r in rows}
+    order = [(sy, v) for sy in ("pendulum", "cart-pole", "compass-gait") for v in ("sos", "simulation", "sampling")]
+    rows = sorted([r for r in old if (r["system"], r["verifier"]) not in done] + rows,
+                  key=lambda r: order.index((r["system"], r["verifier"])) if (r["system"], r["verifier"]) in order else 99)
 write_json(f"{name}.json", rows if not a.quick else {"rows": rows, "machine": machine(), "commit": git_rev()})
 fmt = lambda v, f="{:.3f}": "—" if v is None else (f.format(v) if isinstance(v, float) else str(v))  # noqa: E731
 lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed}; commit {git_rev()})", "",
