@@ -10,8 +10,6 @@ import time
 
 import numpy as np
 
-from .evaluation import json_safe
-
 
 class UserError(Exception):
     """A mistake in the command's input: reported as one line, exit status 2."""
@@ -202,7 +200,7 @@ def cmd_build(a) -> int:
 
 
 def cmd_evaluate(a) -> int:
-    from .evaluation import evaluate
+    from .evaluation import evaluate, json_safe
     tree = _load(a.dir)
     res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet)
     if a.json:
@@ -214,6 +212,7 @@ def cmd_evaluate(a) -> int:
 
 
 def cmd_simulate(a) -> int:
+    from .evaluation import json_safe
     from .evaluation import default_horizon, goal_success, rollouts
     tree = _load(a.dir)
     x0 = parse_vector(a.x0, tree.system.n)

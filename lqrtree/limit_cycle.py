@@ -195,7 +195,7 @@ def cycle_shape(sys: System, sol: GridSolution, jump: str = "saltation", decay: 
 
 
 def return_map_ok(sys: System, sol: GridSolution, c: float, opts, rng: np.random.Generator,
-                  stride: int = 3, per_start: int = 24, debug: bool = False,
+                  stride: int = 3, per_start: int = 24,
                   after_fraction: float = 0.5) -> tuple[bool, dict]:
     """Does the closed loop map the cycle funnel {V <= c} into itself through the next impact?
 
@@ -242,8 +242,6 @@ def return_map_ok(sys: System, sol: GridSolution, c: float, opts, rng: np.random
     # exactly one heel strike before the check (a second one within `after` would be a stumble)
     n_before = np.array([sum(1 for s in ts if s <= roll.t[ee]) for ts, ee in zip(roll.impact_times, e)])
     ok = struck & ~roll.fallen & (n_before == 1) & (V <= c)
-    if debug:
-        return ok, dict(k0=k0, V=V, struck=struck, fallen=roll.fallen, n_before=n_before, X=X)
     return bool(ok.all()), {"states": int(len(X)), "failed": int((~ok).sum()),
                             "max_V_over_c": float(np.max(np.where(struck, V, np.inf)) / c)}
 

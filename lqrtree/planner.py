@@ -18,7 +18,7 @@ import numpy as np
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
 from .systems import System, get_system
-from .trajectory import Trajectory
+from .trajectory import Segment, Trajectory
 from .trajopt import CollocationOptions, collocate
 from .tree import Piece, Tree
 from . import verification as ver
@@ -125,7 +125,6 @@ def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray
     from the interpolant's defects.  It ends a little off the connection point: the end level
     shrinks to (sqrt(rho_end) - |x_end - target|_S)^2, whose ellipsoid (same S) lies inside the
     parent's.  One continuous segment only (fixed-point trees)."""
-    from .trajectory import Segment, Trajectory
     sol = sols[0]
     G = len(sol.t)
     X = np.empty_like(sol.x0)
@@ -239,7 +238,7 @@ def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
             # a branch's end (its parent's funnel slice) or a second impact: plan to here
             return end, path, impacts
         left -= t_end - links["t"][r]
-        impacts += int(links["impact"][piece])
+        impacts += 1
         nxt = int(links["next_piece"][piece])
         r = offs[nxt] + int(links["next_index"][piece])
         piece = nxt
@@ -248,7 +247,6 @@ def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
 def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
     """An initial guess that walks: the tree's own motion along ``path`` (one segment per piece
     passed), offset by the sample's deviation fading out over the first segment."""
-    from .trajectory import Segment, Trajectory
     segs, t0 = [], 0.0
     for i, (a, b) in enumerate(path):
         idx = np.arange(a, b + 1)
@@ -271,7 +269,6 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     tree, hybrid collocation through the impacts on the way (none or one; impact time free), the
     tree's motion as the first guess, TVLQR with the jump, and the funnels verified backwards —
     through the impact by :func:`lqrtree.verification.hybrid_rho`."""
-    from dataclasses import replace
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - x0)
@@ -282,8 +279,7 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
         return Extension(False, "target outside the verified tree", timings=tm)
     t = time.perf_counter()
     guess = _tree_guess(sys, links, path, x_s)
-    copt = replace(opts.collocation, fallback=False)
-    res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=copt, rng=rng,
+    res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation, rng=rng,
                     guess=guess, abort=_STOP.is_set)
     tm["trajopt"] = time.perf_counter() - t
     if not res.success:
@@ -307,7 +303,6 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     tm["verify"] = time.perf_counter() - t
     if any(r is None for r in rhos) or not rhos[0][0] > vo.rho_floor:
         return Extension(False, "verified funnel is empty at the sample", timings=tm)
-    # the start must hold the sample itself (collocation starts there exactly)
     return Extension(True, "added", sols, rhos, int(target), tm)
 
 

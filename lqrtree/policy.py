@@ -53,17 +53,13 @@ class BatchPolicy:
         # pieces that end in an impact hand over when the impact is seen, not on the clock
         self.impact = np.array([p.impact for p in tree.pieces])
         self.hybrid = bool(self.sys.hybrid)
-        allowed = np.ones(len(fl["rho"]), dtype=bool)
-        if root_only:
-            allowed = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
-        self.allowed = allowed & (fl["rho"] > 0)
+        goal_rows = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
+        self.allowed = (goal_rows if root_only else True) & (fl["rho"] > 0)
         # where no funnel holds the state: the least V/rho row of any funnel ("nearest"), or of
         # the goal's ("goal"), as the system documents (measured per system)
-        goal_rows = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
-        self.out_allowed = self.allowed & (goal_rows if getattr(self.sys, "outside_fallback", "nearest") == "goal"
-                                           else True)
-        if not self.out_allowed.any():
-            self.out_allowed = self.allowed
+        self.out_allowed = self.allowed
+        if self.sys.outside_fallback == "goal" and (self.allowed & goal_rows).any():
+            self.out_allowed = self.allowed & goal_rows
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
@@ -292,6 +288,20 @@ class TreeController:
         self._p = int(b.fl["piece"][r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
 
+    def _grid(self, p: int, tau: float) -> tuple[int, int, float]:
+        """Flat rows around clock ``tau`` on piece p and the weight between them (clamped to the
+        piece, as BatchPolicy._interp)."""
+        b = self._b
+        G = b.G[p]
+        if G > 1:
+            g = (tau - b.t0[p]) / b.h[p]
+            g0 = min(max(int(g), 0), G - 2)
+            a = min(max(g - g0, 0.0), 1.0)
+        else:
+            g0, a = 0, 0.0
+        i0 = int(b.fl["offsets"][p]) + g0
+        return i0, (i0 + 1 if G > 1 else i0), a
+
     def _rows(self, t: float, x: np.ndarray):
         b, fl = self._b, self._b.fl
         p = self._p
@@ -306,14 +316,7 @@ class TreeController:
                 if b.stationary[p] or b.impact[p]:
                     break
         G = b.G[p]
-        if G > 1:
-            g = (tau - b.t0[p]) / b.h[p]
-            g0 = min(max(int(g), 0), G - 2)
-            a = min(max(g - g0, 0.0), 1.0)
-        else:
-            g0, a = 0, 0.0
-        i0 = int(fl["offsets"][p]) + g0
-        i1 = i0 + 1 if G > 1 else i0
+        i0, i1, a = self._grid(p, tau)
         if G > 1:
             a2, a3 = a * a, a * a * a
             hp = b.h[p]
@@ -367,14 +370,7 @@ class TreeController:
         K = fl["K"][i0] + a * (fl["K"][i1] - fl["K"][i0])
         if b.hybrid and hold > 0:
             # BatchPolicy's mid-interval feed-forward
-            tau = t + self._offset + b.feedforward_lead * hold
-            p = self._p
-            G = b.G[p]
-            g = min(max((tau - b.t0[p]) / b.h[p], 0.0), G - 1.0) if G > 1 else 0.0
-            j0 = min(int(g), max(G - 2, 0))
-            w = g - j0 if G > 1 else 0.0
-            j0 += int(fl["offsets"][p])
-            j1 = j0 + 1 if G > 1 else j0
+            j0, j1, w = self._grid(self._p, t + self._offset + b.feedforward_lead * hold)
             u0 = fl["u0"][j0] + w * (fl["u0"][j1] - fl["u0"][j0])
         else:
             u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
