@@ -22,8 +22,9 @@ ap.add_argument("--samples", type=int, default=1000)
 ap.add_argument("--workers", type=int, default=1)
 ap.add_argument("--time-limit", type=float, default=None)
 a = ap.parse_args()
+commit = git_rev()               # the code that runs, not what the tree holds when it ends
 res = build_and_evaluate(a.system, a.verifier, a.seed, a.max_iter, a.samples,
-                         os.path.join("out", "bench", a.system), workers=a.workers,
+                         os.path.join("out", "bench", f"{a.system}_{a.verifier or 'default'}"), workers=a.workers,
                          time_limit_s=a.time_limit)
 b, e = res["build"], res["evaluate"]
 tb = b["time_breakdown_s"]
@@ -34,5 +35,6 @@ print(f"{a.system} build: verifier {b['verifier']}, seed {b['seed']}, converged 
 print(f"{a.system} evaluate ({e['samples']} samples, seed {e['seed']}): success {e['success_fraction']:.4f}, "
       f"in funnel {e['in_funnel_fraction']:.4f}, in-funnel success {e['in_funnel_success_fraction']:.4f}, "
       f"root only {e['root_only_success_fraction']:.4f}, {e['wall_time_s']:.1f} s")
-res.update(machine=machine(), commit=git_rev(), time_limit_s=a.time_limit, workers=a.workers)
+res.update(machine=machine(), commit=commit, time_limit_s=a.time_limit, workers=a.workers,
+           max_iter=a.max_iter)
 print("wrote", write_json(f"{a.system}_{b['verifier']}_seed{a.seed}.json", res))

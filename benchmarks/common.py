@@ -17,9 +17,14 @@ def machine() -> dict:
 
 
 def git_rev() -> str:
+    """HEAD's short hash, with "+dirty" when tracked files differ from it (the figures then come
+    from code that no commit holds)."""
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=os.path.dirname(RESULTS)).stdout.strip()
+        def git(*a):
+            return subprocess.run(["git", *a], capture_output=True, text=True,
+                                  cwd=os.path.dirname(RESULTS)).stdout.strip()
+        rev = git("rev-parse", "--short", "HEAD")
+        return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
     except OSError:
         return "?"
 

@@ -8,8 +8,11 @@ Writes benchmarks/results/table1.json (rows: system, verifier, samples, nodes, w
 trajopt_share, verify_share, success_fraction, in_funnel_success_fraction, ...) and table1.md.
 --quick uses MAXITER 40 and 200 evaluation states: a check that runs in minutes, not the table.
 A cell that cannot run yet is written with its reason instead of numbers.
+--import FILE... takes cells from benchmarks/acceptance.py results (the same build and
+evaluation); with --merge, cells run or imported now replace their old rows.
 """
 import argparse
+import fcntl
 import os
 import sys
 import time
@@ -33,6 +36,9 @@ ap.add_argument("--time-limit", type=float, default=None,
                 help="stop each build after this many seconds (the row then says converged: false)")
 ap.add_argument("--merge", action="store_true",
                 help="keep the rows of the existing table for the cells not run now")
+ap.add_argument("--import", dest="imports", nargs="*", default=[], metavar="JSON",
+                help="take cells from benchmarks/acceptance.py result files instead of running them "
+                     "(the same build and evaluation: seed, MAXITER, 1000 states of seed 0)")
 a = ap.parse_args()
 max_iter, samples = (40, 200) if a.quick else (500, 1000)
 
@@ -41,16 +47,32 @@ from lqrtree.planner import build  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 
 rows = []
-for system in a.systems.split(","):
+for path in a.imports:
+    import json
+    with open(path) as fh:
+        d = json.load(fh)
+    b, e = d["build"], d["evaluate"]
+    tb = b["time_breakdown_s"]
+    paper = PAPER.get((b["system"], b["verifier"]))
+    rows.append({"system": b["system"], "verifier": b["verifier"], "seed": b["seed"],
+                 "max_iter": d.get("max_iter", 500), "commit": d.get("commit"),
+                 "time_limit_s": d.get("time_limit_s"), "source": os.path.basename(path),
+                 "paper": dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None,
+                 "samples": b["samples"], "nodes": b["nodes"], "converged": b["converged"],
+                 "wall_time_s": b["wall_time_s"], "trajopt_share": tb["trajopt"] / b["wall_time_s"],
+                 "verify_share": tb["verify"] / b["wall_time_s"],
+                 "success_fraction": e["success_fraction"], "in_funnel_fraction": e["in_funnel_fraction"],
+                 "in_funnel_success_fraction": e["in_funnel_success_fraction"],
+                 "root_only_success_fraction": e["root_only_success_fraction"], "eval_samples": e["samples"]})
+for system in (a.systems.split(",") if not a.imports else []):
     for verifier in a.verifiers.split(","):
-        row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter}
+        row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter,
+               "commit": git_rev(), "time_limit_s": a.time_limit}
         paper = PAPER.get((system, verifier))
         row["paper"] = dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None
         t0 = time.perf_counter()
         try:
             sys_ = get_system(system)
-            if sys_.hybrid and verifier == "sos":
-                raise NotImplementedError("SoS through impacts (the jump condition) is still open (issue 4)")
             tree, rep = build(sys_, sys_.build_options(verifier=verifier, seed=a.seed, max_iter=max_iter,
                                                        time_limit_s=a.time_limit))
             out = os.path.join("out", "table1", f"{system}_{verifier}")
@@ -72,6 +94,9 @@ for system in a.systems.split(","):
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "paper"}, flush=True)
 
 name = "table1_quick" if a.quick else "table1"
+# cells run by separate processes side by side merge one at a time
+lock = open(os.path.join(RESULTS, ".table1.lock"), "w")
+fcntl.flock(lock, fcntl.LOCK_EX)
 if a.merge and not a.quick and os.path.exists(os.path.join(RESULTS, "table1.json")):
     import json
     with open(os.path.join(RESULTS, "table1.json")) as fh:
@@ -82,17 +107,22 @@ if a.merge and not a.quick and os.path.exists(os.path.join(RESULTS, "table1.json
                   key=lambda r: order.index((r["system"], r["verifier"])) if (r["system"], r["verifier"]) in order else 99)
 write_json(f"{name}.json", rows if not a.quick else {"rows": rows, "machine": machine(), "commit": git_rev()})
 fmt = lambda v, f="{:.3f}": "—" if v is None else (f.format(v) if isinstance(v, float) else str(v))  # noqa: E731
-lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed}; commit {git_rev()})", "",
-         "| system | verifier | samples | nodes | planning time | trajopt share | verify share | success | in-funnel success | paper (samples / nodes / time) |",
-         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed})", "",
+         "A build stopped by its time limit before MAXITER consecutive covered-or-failed samples says "
+         "'no' under converged.", "",
+         "| system | verifier | samples | nodes | converged | planning time | trajopt share | verify share | success | in-funnel success | goal alone | paper (samples / nodes / time) | commit |",
+         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
 for r in rows:
     p = r["paper"]
     paper = f"{p['samples']} / {p['nodes']} / {p['planning_time']}" if p else "—"
     t = "—" if r.get("not_run") else f"{r['wall_time_s']:.0f} s"
-    lines.append(f"| {r['system']} | {r['verifier']} | {fmt(r['samples'])} | {fmt(r['nodes'])} | {t} | "
+    conv = "—" if r.get("converged") is None else ("yes" if r["converged"] else "no")
+    lines.append(f"| {r['system']} | {r['verifier']} | {fmt(r['samples'])} | {fmt(r['nodes'])} | {conv} | {t} | "
                  f"{fmt(r['trajopt_share'], '{:.0%}')} | {fmt(r['verify_share'], '{:.0%}')} | "
-                 f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | {paper} |"
+                 f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | "
+                 f"{fmt(r.get('root_only_success_fraction'))} | {paper} | {r.get('commit', '—')} |"
                  + (f" <!-- {r['not_run']} -->" if r.get("not_run") else ""))
 with open(os.path.join(RESULTS, f"{name}.md"), "w") as fh:
     fh.write("\n".join(lines) + "\n")
+fcntl.flock(lock, fcntl.LOCK_UN)
 print("\n".join(lines))

@@ -301,6 +301,8 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             last_status = f"{name}: {type(exc).__name__}: {exc}"
             continue
         last_status = f"{name}: {res.get_solution_result()}"
+        if name == "snopt":
+            last_status += f" info {res.get_solver_details().info}"
         if not res.is_success():
             continue
         zs = res.GetSolution(z)

@@ -117,6 +117,17 @@ class Tree:
             return cand
         return cand[self.values(x, cand) <= fl["rho"][cand]]
 
+    def exclude(self, x: np.ndarray, factor: float = 0.99) -> int:
+        """Shrink every funnel slice that holds x to ``factor`` times V there, so that none holds
+        it any more (falsification by a failed rollout); returns how many slices shrank."""
+        fl = self.flat()
+        rows = self.containing(x)
+        V = self.values(x, rows)
+        for r, v in zip(rows, V):
+            self.pieces[fl["piece"][r]].rho[fl["index"][r]] = factor * v
+        self._flat = None
+        return len(rows)
+
     def contains(self, x: np.ndarray) -> bool:
         """True when x lies in a verified funnel (at some time of some branch)."""
         return len(self.containing(x)) > 0

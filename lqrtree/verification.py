@@ -266,15 +266,23 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
 
 
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
-               opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float]) -> np.ndarray:
+               opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
+               piece_rho=None) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
-    found backwards by the sampling conditions, passes the impact check into B's funnel.
+    found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
+    the planner passes the build's verifier), passes the impact check into B's funnel.
     ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized)."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
+    if piece_rho is None:
+        def piece_rho(sol, c):
+            return sampling_rho(sys, sol, c, opt, rng)
 
     def ok(c):
-        rA = sampling_rho(sys, A, c, opt, rng)
+        try:
+            rA = piece_rho(A, c)
+        except RuntimeError:             # e.g. an SoS program that certifies nothing at this c
+            return None
         if not rA[0] > opt.rho_floor:
             return None
         return rA if impact_window_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt, rng) else None

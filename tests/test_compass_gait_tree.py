@@ -27,6 +27,16 @@ def test_region_holds_the_gait_with_specs_margins(walker, goal):
     lo, hi = walker.sample_region.low, walker.sample_region.high
     assert np.all(x.min(0) - [0.2, 0.2, 1.5, 1.5] >= lo - 1e-9)
     assert np.all(x.max(0) + [0.2, 0.2, 1.5, 1.5] <= hi + 1e-9)
+    # the tube's polyline lies on the gait, and every state within SPEC's margins of it is inside
+    x = shaped.x0                    # the gait on its fine grid (the knots are sparser)
+    d = np.abs(walker.CYCLE_POINTS[:, None, :] - x[None]).max(-1).min(1)
+    assert d.max() < 1e-3
+    rng = np.random.default_rng(3)
+    k = rng.integers(0, len(x), 500)
+    near = x[k] + rng.uniform(-1, 1, (500, 4)) * [0.19, 0.19, 1.45, 1.45]
+    assert walker.sample_region.contains(near).all()
+    far = x[k] + np.sign(rng.uniform(-1, 1, (500, 4))) * [0.5, 0.5, 3.0, 3.0]
+    assert not walker.sample_region.contains(far).any()
 
 
 def test_only_admissible_states_are_drawn(walker):
@@ -128,3 +138,26 @@ def test_states_in_no_funnel_follow_the_gaits_own_controller(small_tree, walker)
     rows = pol.lookup(X[outside])
     assert outside.sum() > 100
     assert all(tree.pieces[p].node == 0 for p in tree.flat()["piece"][rows])
+
+
+def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, monkeypatch):
+    from lqrtree import planner
+    from lqrtree.trajopt import CollocationResult
+    _, shaped, rho, _ = goal
+    tree = cycle_tree(walker, shaped, rho)
+    snap = planner._snapshot(tree)
+    targets = []
+
+    def failing(sys, x_start, x_end, **kw):
+        targets.append(np.array(x_end))
+        return CollocationResult(False, None, status="snopt: infeasible")
+    monkeypatch.setattr(planner, "collocate", failing)
+    opts = walker.build_options()
+    x_s = shaped.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
+    ext = planner.extend(walker, *snap[:4], x_s, [0, 1], opts, snap[4])
+    assert not ext.success and ext.reason.startswith("collocation failed")
+    assert len(targets) == len(opts.leads_s) >= 2
+    # each lead plans onto a different point of the gait, further along it
+    fl = tree.flat()
+    rows = [int(np.argmin(np.abs(fl["x0"] - x).sum(1))) for x in targets]
+    assert len(set(rows)) == len(rows)

@@ -29,6 +29,42 @@ class Box:
         return np.all((x >= self.low) & (x <= self.high), axis=-1)
 
 
+@dataclass(frozen=True)
+class Tube(Box):
+    """The states within ``margin`` (coordinate by coordinate) of a curve, the polyline through
+    ``points`` refined ``refine`` times; ``low``/``high`` is its bounding box, sampled by rejection.
+    A walker's region: perturbations of its gait, not the corners of the gait's bounding box."""
+
+    points: np.ndarray | None = None
+    margin: np.ndarray | None = None
+    refine: int = 8
+
+    def __post_init__(self):
+        P = np.asarray(self.points, dtype=float)
+        s = np.linspace(0.0, len(P) - 1.0, (len(P) - 1) * self.refine + 1)
+        i = np.minimum(s.astype(int), len(P) - 2)
+        dense = P[i] + (s - i)[:, None] * (P[i + 1] - P[i])
+        object.__setattr__(self, "_dense", dense)
+
+    def contains(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        flat = x.reshape(-1, x.shape[-1])
+        near = np.zeros(len(flat), dtype=bool)
+        for c in range(0, len(flat), 2048):      # chunks keep the (chunk, points, n) array small
+            d = np.abs(flat[c:c + 2048, None, :] - self._dense[None]) <= self.margin
+            near[c:c + 2048] = d.all(-1).any(-1)
+        return near.reshape(x.shape[:-1]) & super().contains(x)
+
+    def sample(self, rng: np.random.Generator, k: int | None = None) -> np.ndarray:
+        if k is None:
+            return self.sample(rng, 1)[0]
+        out = np.empty((0, len(self.low)))
+        while len(out) < k:
+            X = rng.uniform(self.low, self.high, size=(3 * (k - len(out)) + 3, len(self.low)))
+            out = np.concatenate([out, X[self.contains(X)]])
+        return out[:k]
+
+
 class System:
     """Continuous (possibly hybrid) control-affine-or-not dynamics ``xdot = f(x, u)``."""
 
@@ -160,7 +196,16 @@ class System:
             "u_max": self.u_max.tolist(),
             "Q": np.asarray(self.Q).tolist(),
             "R": np.asarray(self.R).tolist(),
-            "sample_region": [self.sample_region.low.tolist(), self.sample_region.high.tolist()],
-            "eval_region": [self.eval_region.low.tolist(), self.eval_region.high.tolist()],
+            "sample_region": _region_json(self.sample_region),
+            "eval_region": _region_json(self.eval_region),
             "hybrid": self.hybrid,
         }
+
+
+def _region_json(region: Box):
+    """[low, high] of a box; a tube adds its curve and margin."""
+    out = [region.low.tolist(), region.high.tolist()]
+    if isinstance(region, Tube):
+        out.append({"tube_points": np.asarray(region.points).tolist(),
+                    "tube_margin": np.asarray(region.margin).tolist(), "refine": region.refine})
+    return out

@@ -50,7 +50,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .base import Box, System
+from .base import Box, System, Tube
 
 #: permutation between our order [sw, st, swd, std] and Drake's [st, sw, std, swd] (self-inverse)
 _DRAKE_PERM = np.array([1, 0, 3, 2])
@@ -69,8 +69,11 @@ class CompassGait(System):
     Q, R:
         TVLQR weights (defaults diag(10, 10, 1, 1) and [[15]], the paper's).
     sample_region, eval_region:
-        default: the gait's bounding box :attr:`CYCLE_BOX` grown by 0.2 rad and 1.5 rad/s; only
-        admissible states (swing foot not below the ground in front) are drawn.
+        default: every state within 0.2 rad and 1.5 rad/s, coordinate by coordinate, of the
+        gait (a :class:`Tube` around :attr:`CYCLE_POINTS`: 36 % of the gait's bounding box grown by
+        the same margins, which was the region before; its corners, e.g. both legs leaning far
+        back while the walker falls backwards, are no perturbation of walking); only admissible
+        states (swing foot not below the ground in front) are drawn.
     """
 
     name = "compass-gait"
@@ -88,6 +91,31 @@ class CompassGait(System):
     #: [sw, st, swd, std]; the documented regions are this box grown by REGION_MARGIN (SPEC §2:
     #: every state within 0.2 rad and 1.5 rad/s of the cycle).  A test keeps it in step.
     CYCLE_BOX = (np.array([-0.75, -0.18, -2.65, 0.05]), np.array([0.18, 0.18, 3.70, 1.20]))
+    #: 41 states evenly spaced in time along that gait, heel strike to heel strike (a test keeps
+    #: them on it): the regions are the states within REGION_MARGIN of the polyline through them
+    CYCLE_POINTS = np.array([
+        (0.1759, -0.1759, 0.2567, 0.7403), (0.1783, -0.1605, -0.0453, 0.6650),
+        (0.1738, -0.1468, -0.3607, 0.5920), (0.1625, -0.1346, -0.6695, 0.5225),
+        (0.1446, -0.1239, -0.9680, 0.4564), (0.1203, -0.1146, -1.2535, 0.3938),
+        (0.0899, -0.1067, -1.5223, 0.3350), (0.0538, -0.0999, -1.7705, 0.2805),
+        (0.0126, -0.0944, -1.9938, 0.2311), (-0.0332, -0.0898, -2.1874, 0.1876),
+        (-0.0829, -0.0861, -2.3471, 0.1508), (-0.1356, -0.0831, -2.4690, 0.1215),
+        (-0.1906, -0.0807, -2.5500, 0.1002), (-0.2469, -0.0787, -2.5887, 0.0872),
+        (-0.3035, -0.0768, -2.5848, 0.0822), (-0.3596, -0.0750, -2.5396, 0.0846),
+        (-0.4143, -0.0731, -2.4553, 0.0936), (-0.4668, -0.0709, -2.3354, 0.1080),
+        (-0.5163, -0.0683, -2.1835, 0.1268), (-0.5621, -0.0653, -2.0035, 0.1488),
+        (-0.6038, -0.0618, -1.7991, 0.1731), (-0.6407, -0.0577, -1.5740, 0.1990),
+        (-0.6725, -0.0531, -1.3310, 0.2258), (-0.6988, -0.0479, -1.0730, 0.2533),
+        (-0.7193, -0.0420, -0.8021, 0.2814), (-0.7338, -0.0355, -0.5206, 0.3104),
+        (-0.7420, -0.0284, -0.2302, 0.3405), (-0.7438, -0.0206, 0.0674, 0.3721),
+        (-0.7391, -0.0121, 0.3706, 0.4058), (-0.7276, -0.0029, 0.6778, 0.4423),
+        (-0.7094, 0.0072, 0.9875, 0.4821), (-0.6844, 0.0183, 1.2977, 0.5260),
+        (-0.6526, 0.0303, 1.6065, 0.5745), (-0.6141, 0.0434, 1.9115, 0.6280),
+        (-0.5690, 0.0578, 2.2101, 0.6868), (-0.5175, 0.0735, 2.4990, 0.7510),
+        (-0.4598, 0.0907, 2.7743, 0.8203), (-0.3963, 0.1094, 3.0316, 0.8944),
+        (-0.3273, 0.1299, 3.2659, 0.9722), (-0.2536, 0.1520, 3.4702, 1.0527),
+        (-0.1759, 0.1759, 3.6236, 1.1332),
+    ])
     REGION_MARGIN = np.array([0.2, 0.2, 1.5, 1.5])
     collocation_defaults = {"knots": 15, "duration_bounds": (0.02, 1.5), "timeout_s": 10.0,
                             "retries": 0, "fallback": False, "major_iterations": 200,
@@ -114,8 +142,9 @@ class CompassGait(System):
         self.u_max = np.array([self.torque_limit])
         self.Q = np.diag([10.0, 10.0, 1.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
         self.R = np.array([[15.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
-        default_box = Box(self.CYCLE_BOX[0] - self.REGION_MARGIN, self.CYCLE_BOX[1] + self.REGION_MARGIN)
-        self.sample_region = default_box if sample_region is None else sample_region
+        tube = Tube(self.CYCLE_BOX[0] - self.REGION_MARGIN, self.CYCLE_BOX[1] + self.REGION_MARGIN,
+                    points=self.CYCLE_POINTS, margin=self.REGION_MARGIN)
+        self.sample_region = tube if sample_region is None else sample_region
         self.eval_region = self.sample_region if eval_region is None else eval_region
         self.x_goal = None
         self.u_goal = None
