@@ -96,7 +96,7 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
 
 
 def _falsifies(sys: System, opts: BuildOptions) -> bool:
-    return opts.verifier == "simulation" and opts.tree_falsification and not sys.hybrid
+    return opts.verifier == "simulation" and opts.tree_falsification
 
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
@@ -320,7 +320,11 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     try:
         rhos = [None] * len(sols)
         rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng)
+        if _falsifies(sys, opts):        # the impact too is falsified by the tree's rollouts
+            rhos[:-1] = [np.full(len(s.t), vo.sim_rho_init) for s in sols[:-1]]
         for i in range(len(sols) - 2, -1, -1):
+            if rhos[i] is not None:
+                break
             if not rhos[i + 1][0] > vo.rho_floor:
                 break
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
@@ -373,6 +377,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
     rep.time_breakdown_s["verify"] += time.perf_counter() - tv
     tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
+    if _falsifies(sys, opts):
+        tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
     streak = 0
     if checkpoint is not None:          # the goal alone is already a usable tree
         _finish(rep, t_start)

@@ -58,6 +58,10 @@ class BatchPolicy:
         # where no funnel holds the state: the least V/rho row of any funnel ("nearest"), or of
         # the goal's ("goal"), as the system documents (measured per system)
         self.out_allowed = self.allowed
+        # which holding funnel a state follows: the least time to go (verified funnels), or the
+        # least cost-to-go V (funnels that start large and are falsified: with time to go, the
+        # largest ones would take every state, whatever their distance)
+        self.by_cost = tree.meta.get("lookup") == "cost_to_go"
         if self.sys.outside_fallback == "goal" and (self.allowed & goal_rows).any():
             self.out_allowed = self.allowed & goal_rows
         self.piece = np.zeros(0, dtype=int)
@@ -75,7 +79,8 @@ class BatchPolicy:
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
-        inside); states in no funnel get the row with the smallest V / rho."""
+        inside) or, for trees that say ``meta["lookup"] == "cost_to_go"``, the least V; states
+        in no funnel get the row with the smallest V / rho."""
         fl = self.fl
         if len(X) == 1:
             # one state (the single-loop controller): the tree's box-prefiltered containment test
@@ -83,8 +88,9 @@ class BatchPolicy:
             cand = self.tree.containing(X[0])
             cand = cand[self.allowed[cand]]
             if len(cand):
-                ratio = self.tree.values(X[0], cand) / fl["rho"][cand]
-                return np.array([cand[np.argmin(fl["tgo"][cand] + 1e-3 * ratio)]])
+                v = self.tree.values(X[0], cand)
+                key = v if self.by_cost else fl["tgo"][cand] + 1e-3 * v / fl["rho"][cand]
+                return np.array([cand[np.argmin(key)]])
         rows = np.nonzero(self.allowed)[0]
         out = np.empty(len(X), dtype=int)
         chunk = max(1, 2_000_000 // max(len(rows), 1))
@@ -94,7 +100,8 @@ class BatchPolicy:
             v = np.einsum("bki,kij,bkj->bk", d, fl["S"][rows], d)
             ratio = v / fl["rho"][rows]
             inside = ratio <= 1.0
-            score = np.where(inside, fl["tgo"][rows][None] + 1e-3 * ratio, np.inf)
+            key = v if self.by_cost else fl["tgo"][rows][None] + 1e-3 * ratio
+            score = np.where(inside, key, np.inf)
             best_in = np.argmin(score, axis=1)
             best_out = np.argmin(np.where(self.out_allowed[rows][None], ratio, np.inf), axis=1)
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]

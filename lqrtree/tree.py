@@ -118,10 +118,12 @@ class Tree:
         return cand[self.values(x, cand) <= fl["rho"][cand]]
 
     def exclude(self, x: np.ndarray, factor: float = 0.99) -> int:
-        """Shrink every funnel slice that holds x to ``factor`` times V there, so that none holds
-        it any more (falsification by a failed rollout); returns how many slices shrank."""
+        """Shrink every branch's funnel slice that holds x to ``factor`` times V there, so that
+        none holds it any more (falsification by a failed rollout); returns how many shrank.
+        The goal's funnel keeps its own certificate: success is judged by it."""
         fl = self.flat()
         rows = self.containing(x)
+        rows = rows[[self.pieces[p].node != 0 for p in fl["piece"][rows]]] if len(rows) else rows
         V = self.values(x, rows)
         for r, v in zip(rows, V):
             self.pieces[fl["piece"][r]].rho[fl["index"][r]] = factor * v

@@ -190,7 +190,13 @@ def simulation_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarr
                         opt: VerifierOptions, rng: np.random.Generator, dt: float = 0.01) -> float:
     """Largest level such that every rollout started inside converges (falsification)."""
     rho = opt.goal_rho_max
-    steps = int(opt.goal_horizon_s / dt)
+    # long enough for the slowest mode of the linear loop to bring V down by e^-16, so that the
+    # convergence test below is about the nonlinear loop, not the horizon (the cart-pole's slowest
+    # pair, -0.53 s^-1, leaves V at 0.5 % of its start after 5 s: every state "failed")
+    A, B = sys.jacobians(x0, u0)
+    slow = float(np.max(np.linalg.eigvals(A - B @ K).real))
+    horizon = opt.goal_horizon_s if slow >= 0 else max(opt.goal_horizon_s, 8.0 / -slow)
+    steps = int(horizon / dt)
     for _ in range(opt.sim_rounds):
         X = x0 + ellipsoid_samples(S, rho, opt.sim_samples, rng)
         V0 = np.einsum("bi,ij,bj->b", X - x0, S, X - x0)

@@ -64,7 +64,7 @@ def test_closed_loop_nominal_is_consistent_and_ends_inside_the_parent(cart_pole,
 
 
 def test_extension_to_the_goal_succeeds(cart_pole):
-    opts = cart_pole.build_options()
+    opts = cart_pole.build_options(verifier="sampling")   # a certified funnel, not a large start
     tree = goal_tree(cart_pole, opts, np.random.default_rng(0))
     ext = extend(cart_pole, *_snapshot(tree), np.array([0.3, 0.4, 0.0, 0.0]), [0, 1], opts)
     assert ext.success, ext.reason

@@ -53,12 +53,19 @@ class CartPole(System):
     as the verified nominal (the interpolant's defects between knots, up to 4 rad/s^2 with 21
     knots over 5 s, emptied half the funnels: 20 connections to the goal, 31 knots, R = 1:
     19 verified with it, 9 without).
+
+    Default verifier: ``simulation`` (Reist & Tedrake 2010, falsified by the tree's own
+    rollouts), chosen on measured speed with measured soundness: seed 0, it converged in 54 s
+    (602 samples, 35 nodes) and 1000 evaluation states gave success 1.000 and in-funnel success
+    1.000 (goal LQR alone 0.406), while the ``sampling`` verifier's build had not converged after
+    20 minutes (3629 samples, 584 nodes, 70 % of the region covered; success 0.995).
     """
 
     name = "cart-pole"
     n, m = 4, 1
     state_names = ("x", "theta", "xdot", "thetadot")
     input_names = ("f",)
+    default_verifier = "simulation"
     collocation_defaults = dict(knots=31, duration_bounds=(0.5, 3.0), time_weight=100.0,
                                 guess_input_scale=0.1, retries=0, fallback=False,
                                 alternative_windings=True, closed_loop_nominal=True)
