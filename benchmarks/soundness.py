@@ -1,6 +1,6 @@
 """Issue 4, item 4: what each certificate costs and buys, on the same pendulum branches.
 
-For each verifier (sampling, simulation, sos): verification time, funnel volume (area of the
+For each verifier (sampling, simulation per branch, sos): verification time, funnel volume (area of the
 ellipse slices summed over the grid, relative to the sampling verifier's), and the fraction of
 states drawn uniformly inside the funnel (at uniformly random grid times) that end in the end set
 when simulated without noise along the branch.  Writes benchmarks/results/soundness.json and a
@@ -53,7 +53,10 @@ while made < a.branches:
     for v in verifiers:
         t0 = time.perf_counter()
         try:
-            rhos[v] = verify_branch(sys_, sol, rho_goal, BuildOptions(verifier=v), np.random.default_rng(made))
+            # per branch: the tree-level falsification (the simulation verifier's default in a
+            # build) has no funnel of its own before the tree's rollouts shrink it
+            rhos[v] = verify_branch(sys_, sol, rho_goal, BuildOptions(verifier=v, tree_falsification=False),
+                                    np.random.default_rng(made))
         except Exception:
             rhos[v] = np.zeros(len(sol.t))
         stats[v]["time_s"].append(time.perf_counter() - t0)

@@ -27,6 +27,12 @@ from . import verification as ver
 
 #: set by the first Ctrl-C of a build: solves end early and the build stops with its tree
 _STOP = threading.Event()
+#: perf_counter time at which the running build's --time-limit ends its solves (in process)
+_DEADLINE = [float("inf")]
+
+
+def _stopping() -> bool:
+    return _STOP.is_set() or time.perf_counter() > _DEADLINE[0]
 
 
 @dataclass
@@ -91,7 +97,7 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
         return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng)
     if opts.verifier == "sos":
         from .sos import sos_rho
-        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng)
+        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng, abort=_stopping)
     raise ValueError(f"unknown verifier {opts.verifier!r}")
 
 
@@ -192,12 +198,12 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     target = x0[j]
     start = target + sys.wrap(x_s - target)
     t = time.perf_counter()
-    res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=_STOP.is_set)
+    res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=_stopping)
     if not res.success and opts.collocation.alternative_windings:
         for alt in alternative_starts(sys, start, target):
-            if _STOP.is_set():
+            if _stopping():
                 break
-            res = collocate(sys, alt, target, options=opts.collocation, rng=rng, abort=_STOP.is_set)
+            res = collocate(sys, alt, target, options=opts.collocation, rng=rng, abort=_stopping)
             if res.success:
                 break
     tm["trajopt"] = time.perf_counter() - t
@@ -304,8 +310,8 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
         tried.add(target)
         guess = _tree_guess(sys, links, path, x_s)
         res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
-                        rng=rng, guess=guess, abort=_STOP.is_set)
-        if res.success or _STOP.is_set():
+                        rng=rng, guess=guess, abort=_stopping)
+        if res.success or _stopping():
             break
     tm["trajopt"] = time.perf_counter() - t
     if res is None:
@@ -388,6 +394,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     from .parallel import make_executor
     pool = make_executor(opts.workers)
     _STOP.clear()
+    _DEADLINE[0] = t_start + opts.time_limit_s if opts.time_limit_s is not None else float("inf")
     previous = None
     falsify = _falsifies(sys, opts)
     queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
@@ -437,8 +444,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             snap = _snapshot(tree)
             links = snap[4:]             # only walkers' snapshots carry the tree's links
             results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, *links) for x_s, sd in batch])
-            if _STOP.is_set():
-                break                    # the batch was cut short: its results do not count
+            if _stopping():
+                break                    # interrupted or out of time: a cut-short batch does not count
             for (x_s, _), ext in zip(batch, results):
                 for k, v in ext.timings.items():
                     rep.time_breakdown_s[k] += v
@@ -467,6 +474,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     except KeyboardInterrupt:
         rep.interrupted = True
     finally:
+        _DEADLINE[0] = float("inf")
         pool.close()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)

@@ -800,13 +800,14 @@ def _level_search(prog: "_FunnelProgram", k: int, h: float, r1: float, m1: float
     return math.exp(x_lo), m_lo
 
 
-def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None) -> np.ndarray:
+def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None, abort=None) -> np.ndarray:
     """Funnel levels rho (G,) on the branch grid, rho[-1] = rho_final, certified by SOS programs at
     the sampled times (every ``sos_time_stride``-th grid point; an interval that cannot be
     certified is split, down to single grid steps) and interpolated in between
     (``sos_interpolation``: exponential, i.e. linear in log rho, or linear).
 
-    Raises :class:`SosFailure` when no positive level can be certified."""
+    Raises :class:`SosFailure` when no positive level can be certified, or when ``abort()``
+    turns True between sampled times (a build out of time or interrupted)."""
     G = len(sol.t)
     if not rho_final > 0:
         raise SosFailure(f"end-set level {rho_final!r} is not positive")
@@ -826,6 +827,8 @@ def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None) -> 
         dn = np.zeros(G)
     ks, rs = [b], [r_b]
     while b > 0:
+        if abort is not None and abort():
+            raise SosFailure("stopped (the build's time is up or it was interrupted)")
         a = max(k for k in regular if k < b)
         while True:
             h = sol.t[b] - sol.t[a]
