@@ -53,7 +53,8 @@ class BuildOptions:
     substeps: int = 4
     #: False connects covered samples too (dense trees for benchmarks; not Alg. 2)
     skip_covered: bool = True
-    #: ``simulation`` verifier on fixed-point systems, as Reist & Tedrake (2010): a new branch's
+    #: ``simulation`` verifier on fixed-point systems (walkers: per branch), as Reist & Tedrake
+    #: (2010): a new branch's
     #: funnel starts large (``sim_rho_init``, ending in its parent's slice); a sample that a
     #: funnel holds is run under the whole tree's policy, counts as covered when it reaches the
     #: goal, and otherwise is excluded from every funnel slice that held it and connected.
@@ -102,7 +103,10 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
 
 
 def _falsifies(sys: System, opts: BuildOptions) -> bool:
-    return opts.verifier == "simulation" and opts.tree_falsification
+    # not on walkers: measured (seed 0, 600 s, 203 nodes), 2 of 961 samples reached the cycle under
+    # the tree and 1000 evaluation states gave success 0.002 against 0.124 for the gait's own
+    # controller: large fresh funnels around a gait take every state off it
+    return opts.verifier == "simulation" and opts.tree_falsification and not sys.hybrid
 
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
