@@ -17,14 +17,16 @@ def machine() -> dict:
 
 
 def git_rev() -> str:
-    """HEAD's short hash, with "+dirty" when tracked files differ from it (the figures then come
-    from code that no commit holds)."""
+    """HEAD's short hash, with "+dirty" when tracked code differs from it (the figures then come
+    from code that no commit holds; results and Markdown do not count)."""
     try:
         def git(*a):
             return subprocess.run(["git", *a], capture_output=True, text=True,
-                                  cwd=os.path.dirname(RESULTS)).stdout.strip()
-        rev = git("rev-parse", "--short", "HEAD")
-        return rev + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+                                  cwd=os.path.dirname(RESULTS)).stdout
+        rev = git("rev-parse", "--short", "HEAD").strip()
+        changed = [ln[3:] for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+        code = [f for f in changed if not f.startswith("benchmarks/results/") and not f.endswith(".md")]
+        return rev + ("+dirty" if code else "")
     except OSError:
         return "?"
 
