@@ -39,6 +39,8 @@ ap.add_argument("--merge", action="store_true",
 ap.add_argument("--import", dest="imports", nargs="*", default=[], metavar="JSON",
                 help="take cells from benchmarks/acceptance.py result files instead of running them "
                      "(the same build and evaluation: seed, MAXITER, 1000 states of seed 0)")
+ap.add_argument("--render", action="store_true",
+                help="run nothing: rewrite table1.md from table1.json (with --merge)")
 a = ap.parse_args()
 max_iter, samples = (40, 200) if a.quick else (500, 1000)
 
@@ -64,7 +66,7 @@ for path in a.imports:
                  "success_fraction": e["success_fraction"], "in_funnel_fraction": e["in_funnel_fraction"],
                  "in_funnel_success_fraction": e["in_funnel_success_fraction"],
                  "root_only_success_fraction": e["root_only_success_fraction"], "eval_samples": e["samples"]})
-for system in (a.systems.split(",") if not a.imports else []):
+for system in (a.systems.split(",") if not (a.imports or a.render) else []):
     for verifier in a.verifiers.split(","):
         row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter,
                "commit": git_rev(), "time_limit_s": a.time_limit}
@@ -120,8 +122,12 @@ for r in rows:
     lines.append(f"| {r['system']} | {r['verifier']} | {fmt(r['samples'])} | {fmt(r['nodes'])} | {conv} | {t} | "
                  f"{fmt(r['trajopt_share'], '{:.0%}')} | {fmt(r['verify_share'], '{:.0%}')} | "
                  f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | "
-                 f"{fmt(r.get('root_only_success_fraction'))} | {paper} | {r.get('commit', '—')} |"
-                 + (f" <!-- {r['not_run']} -->" if r.get("not_run") else ""))
+                 f"{fmt(r.get('root_only_success_fraction'))} | {paper} | {r.get('commit', '—')} |")
+notes = [f"- {r['system']} / {r['verifier']}: {r['not_run']}" for r in rows if r.get("not_run")]
+notes += [f"- {r['system']} / {r['verifier']}: evaluated on {r['eval_samples']} states"
+          for r in rows if r.get("eval_samples") not in (None, samples)]
+if notes:
+    lines += ["", "Notes:"] + notes
 with open(os.path.join(RESULTS, f"{name}.md"), "w") as fh:
     fh.write("\n".join(lines) + "\n")
 fcntl.flock(lock, fcntl.LOCK_UN)
