@@ -45,11 +45,19 @@ def _copies(sys, xy: np.ndarray, i: int, j: int) -> list[np.ndarray]:
     return out
 
 
-def _set_window(ax, sys, i: int, j: int) -> None:
-    for k, setter in ((i, ax.set_xlim), (j, ax.set_ylim)):
+def _set_window(ax, sys, i: int, j: int, extra: np.ndarray | None = None) -> None:
+    """Wrapped angles show one turn; other coordinates the sampled region with a quarter of its
+    width around it (and ``extra`` points, e.g. a rollout): funnels that are estimates, not
+    proofs, can reach far beyond what was tested, and would otherwise fill the figure."""
+    for c, (k, setter) in enumerate(((i, ax.set_xlim), (j, ax.set_ylim))):
         w = _window(sys, k)
-        if w is not None:
-            setter(*w)
+        if w is None:
+            lo, hi = sys.sample_region.low[k], sys.sample_region.high[k]
+            pad = 0.25 * (hi - lo)
+            w = (lo - pad, hi + pad)
+            if extra is not None and np.isfinite(extra[:, c]).any():
+                w = (min(w[0], np.nanmin(extra[:, c])), max(w[1], np.nanmax(extra[:, c])))
+        setter(*w)
 
 
 def draw_funnels(ax, tree: Tree, i: int, j: int, color="tab:blue", alpha=0.12, stride: int = 1):
@@ -112,6 +120,7 @@ def plot_rollout(tree: Tree, roll, path: str, k: int = 0) -> None:
                 xy = np.insert(xy, jumps + 1, np.nan, axis=0)
         ax.plot(xy[:, 0], xy[:, 1], color="tab:orange", lw=1.5, label="closed loop")
         ax.plot(xy[0, 0], xy[0, 1], "go", label="start")
+        _set_window(ax, sys, i, j, extra=xy)
         ax.legend(loc="best", fontsize=8)
     for ax in axes[0, len(planes):]:
         ax.set_visible(False)

@@ -131,7 +131,13 @@ class Tree:
         return len(rows)
 
     def contains(self, x: np.ndarray) -> bool:
-        """True when x lies in a verified funnel (at some time of some branch)."""
+        """True when x lies in a verified funnel (at some time of some branch).  Funnels falsified
+        by the tree's rollouts (simulation verifier) were tested only at states of the sampling
+        region, so outside it they claim nothing."""
+        if self.meta.get("lookup") == "cost_to_go":
+            xw = self.system.wrap(np.asarray(x, float))
+            if not self.system.sample_region.contains(xw):
+                return False
         return len(self.containing(x)) > 0
 
     def nearest(self, x: np.ndarray) -> int:

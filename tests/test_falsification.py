@@ -55,6 +55,10 @@ def test_a_falsified_cart_pole_tree_does_what_it_claims(cart_pole):
     assert opts.verifier == "simulation" and opts.tree_falsification
     tree, rep = build(cart_pole, opts)
     assert rep.converged and rep.samples_inside >= 60 and tree.meta["lookup"] == "cost_to_go"
+    # the large funnels were tested on the region only: beyond it they claim nothing
+    far = np.array([8.0, np.pi, 0.0, 0.0])
+    assert len(tree.containing(far)) > 0 and not tree.contains(far)
+    assert tree.contains(cart_pole.x_goal)
     ev = evaluate(tree, 200, 5)
     assert ev["in_funnel_fraction"] > 0.9
     assert ev["in_funnel_success_fraction"] >= 0.95
