@@ -66,6 +66,8 @@ class CartPole(System):
     state_names = ("x", "theta", "xdot", "thetadot")
     input_names = ("f",)
     default_verifier = "simulation"
+    #: hanging at rest, the cart centred: a swing-up (`make demo SYSTEM=cart-pole`)
+    demo_x0 = (0.0, 0.0, 0.0, 0.0)
     collocation_defaults = dict(knots=31, duration_bounds=(0.5, 3.0), time_weight=100.0,
                                 guess_input_scale=0.1, retries=0, fallback=False,
                                 alternative_windings=True, closed_loop_nominal=True)
