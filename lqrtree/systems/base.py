@@ -159,13 +159,16 @@ class System:
     #: documented planning defaults (see :meth:`build_options`)
     default_verifier: str = "sampling"
     collocation_defaults: dict = {}
+    verifier_defaults: dict = {}
 
     def build_options(self, verifier: str | None = None, **overrides):
         """The build options this system is documented to use, with ``overrides`` applied."""
         from ..planner import BuildOptions
         from ..trajopt import CollocationOptions
+        from ..verification import VerifierOptions
         opts = BuildOptions(verifier=verifier or self.default_verifier,
-                            collocation=CollocationOptions(**self.collocation_defaults))
+                            collocation=CollocationOptions(**self.collocation_defaults),
+                            verifier_options=VerifierOptions(**self.verifier_defaults))
         for k, v in overrides.items():
             if v is not None:
                 setattr(opts, k, v)
