@@ -48,30 +48,39 @@ from lqrtree.evaluation import evaluate  # noqa: E402
 from lqrtree.planner import build  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 
+
+
+def paper_cell(system: str, verifier: str):
+    paper = PAPER.get((system, verifier))
+    return dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None
+
+
+def figures(b: dict, e: dict) -> dict:
+    """A cell's figures from a build report and an evaluation (both as JSON dicts)."""
+    tb = b["time_breakdown_s"]
+    return dict(samples=b["samples"], nodes=b["nodes"], converged=b["converged"],
+                wall_time_s=b["wall_time_s"], trajopt_share=tb["trajopt"] / b["wall_time_s"],
+                verify_share=tb["verify"] / b["wall_time_s"], success_fraction=e["success_fraction"],
+                in_funnel_fraction=e["in_funnel_fraction"],
+                in_funnel_success_fraction=e["in_funnel_success_fraction"],
+                root_only_success_fraction=e["root_only_success_fraction"], eval_samples=e["samples"])
+
+
 rows = []
 for path in a.imports:
     import json
     with open(path) as fh:
         d = json.load(fh)
     b, e = d["build"], d["evaluate"]
-    tb = b["time_breakdown_s"]
-    paper = PAPER.get((b["system"], b["verifier"]))
     rows.append({"system": b["system"], "verifier": b["verifier"], "seed": b["seed"],
                  "max_iter": d.get("max_iter", 500), "commit": d.get("commit"),
                  "time_limit_s": d.get("time_limit_s"), "source": os.path.basename(path),
-                 "paper": dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None,
-                 "samples": b["samples"], "nodes": b["nodes"], "converged": b["converged"],
-                 "wall_time_s": b["wall_time_s"], "trajopt_share": tb["trajopt"] / b["wall_time_s"],
-                 "verify_share": tb["verify"] / b["wall_time_s"],
-                 "success_fraction": e["success_fraction"], "in_funnel_fraction": e["in_funnel_fraction"],
-                 "in_funnel_success_fraction": e["in_funnel_success_fraction"],
-                 "root_only_success_fraction": e["root_only_success_fraction"], "eval_samples": e["samples"]})
+                 "paper": paper_cell(b["system"], b["verifier"]), **figures(b, e)})
 for system in (a.systems.split(",") if not (a.imports or a.render) else []):
     for verifier in a.verifiers.split(","):
         row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter,
                "commit": git_rev(), "time_limit_s": a.time_limit}
-        paper = PAPER.get((system, verifier))
-        row["paper"] = dict(zip(("samples", "nodes", "planning_time"), paper)) if paper else None
+        row["paper"] = paper_cell(system, verifier)
         t0 = time.perf_counter()
         try:
             sys_ = get_system(system)
@@ -80,14 +89,7 @@ for system in (a.systems.split(",") if not (a.imports or a.render) else []):
             out = os.path.join("out", "table1", f"{system}_{verifier}")
             os.makedirs(out, exist_ok=True)
             tree.save(os.path.join(out, "tree.npz"))
-            ev = evaluate(tree, samples, 0)
-            tb = rep.time_breakdown_s
-            row.update(samples=rep.samples, nodes=rep.nodes, converged=rep.converged,
-                       wall_time_s=rep.wall_time_s,
-                       trajopt_share=tb["trajopt"] / rep.wall_time_s, verify_share=tb["verify"] / rep.wall_time_s,
-                       success_fraction=ev["success_fraction"], in_funnel_fraction=ev["in_funnel_fraction"],
-                       in_funnel_success_fraction=ev["in_funnel_success_fraction"],
-                       root_only_success_fraction=ev["root_only_success_fraction"], eval_samples=samples)
+            row.update(figures(rep.to_json(), evaluate(tree, samples, 0)))
         except (NotImplementedError, RuntimeError, ValueError) as exc:
             row.update(samples=None, nodes=None, wall_time_s=time.perf_counter() - t0, trajopt_share=None,
                        verify_share=None, success_fraction=None, in_funnel_success_fraction=None,

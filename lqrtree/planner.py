@@ -54,10 +54,10 @@ class BuildOptions:
     #: False connects covered samples too (dense trees for benchmarks; not Alg. 2)
     skip_covered: bool = True
     #: ``simulation`` verifier on fixed-point systems (walkers: per branch), as Reist & Tedrake
-    #: (2010): a new branch's
-    #: funnel starts large (``sim_rho_init``, ending in its parent's slice); a sample that a
-    #: funnel holds is run under the whole tree's policy, counts as covered when it reaches the
-    #: goal, and otherwise is excluded from every funnel slice that held it and connected.
+    #: (2010): a new branch's funnel starts large (``sim_rho_init``, ending in its parent's
+    #: slice); a sample that a funnel holds is run under the whole tree's policy, counts as
+    #: covered when it reaches the goal, and otherwise is excluded from every funnel slice that
+    #: held it and connected.
     #: False: each branch is falsified on its own by rollouts into its parent's slice.
     tree_falsification: bool = True
     #: samples drawn and run under the tree at once (one vectorised rollout); samples later in a
@@ -297,9 +297,10 @@ def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
 
 def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions, links) -> Extension:
     """A walker's extension: nearest row by V / rho, a target ``opts.leads_s`` ahead of it along the
-    tree (the first lead whose collocation succeeds), hybrid collocation through the impacts on the way (none or one; impact time free), the
-    tree's motion as the first guess, TVLQR with the jump, and the funnels verified backwards —
-    through the impact by :func:`lqrtree.verification.hybrid_rho`."""
+    tree (the first lead whose collocation succeeds), hybrid collocation through the impacts on
+    the way (none or one; impact time free), the tree's motion as the first guess, TVLQR with the
+    jump, and the funnels verified backwards — through the impact by
+    :func:`lqrtree.verification.hybrid_rho`."""
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - x0)
@@ -330,11 +331,7 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     try:
         rhos = [None] * len(sols)
         rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng)
-        if _falsifies(sys, opts):        # the impact too is falsified by the tree's rollouts
-            rhos[:-1] = [np.full(len(s.t), vo.sim_rho_init) for s in sols[:-1]]
         for i in range(len(sols) - 2, -1, -1):
-            if rhos[i] is not None:
-                break
             if not rhos[i + 1][0] > vo.rho_floor:
                 break
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
@@ -387,7 +384,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
     rep.time_breakdown_s["verify"] += time.perf_counter() - tv
     tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
-    if _falsifies(sys, opts):
+    falsify = _falsifies(sys, opts)
+    if falsify:
         tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
     streak = 0
     if checkpoint is not None:          # the goal alone is already a usable tree
@@ -400,7 +398,6 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     _STOP.clear()
     _DEADLINE[0] = t_start + opts.time_limit_s if opts.time_limit_s is not None else float("inf")
     previous = None
-    falsify = _falsifies(sys, opts)
     queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
     if threading.current_thread() is threading.main_thread():
         def on_sigint(signum, frame):
@@ -410,8 +407,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
-               and (opts.time_limit_s is None or time.perf_counter() - t_start < opts.time_limit_s)
-               and not _STOP.is_set()):
+               and not _stopping()):
             batch = []
             if falsify and not queue:
                 t = time.perf_counter()
