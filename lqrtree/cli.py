@@ -252,7 +252,7 @@ def cmd_plot(a) -> int:
 
 
 def cmd_limit_cycle(a) -> int:
-    from .limit_cycle import GaitOptions, cycle_funnel, cycle_shape, find_limit_cycle, periodic_tvlqr
+    from .limit_cycle import GaitOptions, goal_cycle
     from .systems import get_system
     from .verification import VerifierOptions
     sys_ = get_system(a.system)
@@ -270,24 +270,19 @@ def cmd_limit_cycle(a) -> int:
     except OSError as exc:
         raise UserError(f"cannot create --out directory {a.out!r}: {exc.strerror}") from None
     try:
-        cycle = find_limit_cycle(sys_, opts, seed=a.seed)
+        goal = goal_cycle(sys_, opts, VerifierOptions(), seed=a.seed)
     except RuntimeError as exc:
         raise UserError(f"{exc} (try another --step-length or --speed)") from None
-    sol, info = periodic_tvlqr(sys_, cycle, opts)
-    shaped = cycle_shape(sys_, sol, jump="resync")
-    try:
-        rho, funnel = cycle_funnel(sys_, shaped, VerifierOptions(), np.random.default_rng([a.seed, 17]))
-        sol = shaped
-    except RuntimeError as exc:
-        rho = np.zeros(len(sol.t))
-        funnel = {"failed": str(exc)}
+    cycle, sol, rho, info = goal.cycle, goal.funnel, goal.rho, goal.info
+    funnel = {"core": info["funnel"], "basin": info["basin"]}
     seg = cycle.trajectory.segments[0]
-    arrays = dict(t=seg.t, x=seg.x, u=seg.u, grid_t=sol.t, S=sol.S, K=sol.K, rho=rho)
+    arrays = dict(t=seg.t, x=seg.x, u=seg.u, grid_t=sol.t, S=sol.S, K=sol.K, rho=rho,
+                  core_S=goal.core[0], core_rho=np.full(len(sol.t), goal.core[1]))
     tmp = os.path.join(a.out, ".limit_cycle.npz.tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
     os.replace(tmp, os.path.join(a.out, "limit_cycle.npz"))
-    summary = dict(cycle.summary(), system=sys_.name, riccati=info, funnel=funnel)
+    summary = dict(cycle.summary(), system=sys_.name, riccati=info["riccati"], funnel=funnel)
     _atomic_json(os.path.join(a.out, "limit_cycle.json"), summary)
     from .plots import plot_cycle
     plot_cycle(sys_, sol, rho, os.path.join(a.out, "limit_cycle.png"), title=

@@ -30,7 +30,13 @@ def json_safe(obj):
 
 def default_horizon(tree: Tree) -> float:
     tgo = float(np.max(tree.flat()["tgo"])) if len(tree.pieces) else 0.0
-    return max(tree.system.eval_horizon_s, tgo + tree.system.settle_s + 1.0)
+    settle = tree.system.settle_s
+    basin = tree.meta.get("goal", {}).get("basin") if isinstance(tree.meta.get("goal"), dict) else None
+    if basin and "periods" in basin and "period_s" in tree.meta["goal"]:
+        # a walker's basin promises the core within this many periods of entering it: the
+        # horizon gives every funnel's promise that long after its branch ends
+        settle = max(settle, basin["periods"] * tree.meta["goal"]["period_s"])
+    return max(tree.system.eval_horizon_s, tgo + settle + 1.0)
 
 
 def goal_success(tree: Tree, roll) -> np.ndarray:

@@ -5,8 +5,12 @@
   (and optionally the speed, which fixes the period).
 * :func:`periodic_tvlqr` — the paper's Alg. 1: Riccati backwards over one step, the jump at the
   impact, repeated until S at the end of the step stops changing.
-* :func:`cycle_funnel` — the largest level whose funnel the closed loop maps into itself over one
-  period, the impact included.
+* :func:`cycle_funnel` — the *core*: the largest level whose funnel the closed loop maps into
+  itself over one period, the impact included (sampled return map, on the noise-shaped form of
+  :func:`cycle_shape`).
+* :func:`cycle_basin` — the *basin*: the goal funnel the tree grows from, a larger set on a
+  region-scaled form (:func:`basin_shape`) whose sampled states walk into the core within a few
+  steps without falling.  The core is where success is judged; the basin is what branches end in.
 """
 from __future__ import annotations
 
@@ -134,11 +138,14 @@ def periodic_tvlqr(sys: System, cycle: LimitCycle, opts: GaitOptions | None = No
                  "jump": opts.jump}
 
 
-def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | None = None):
-    """A tree holding only the goal cycle: one piece that hands over to itself through the impact."""
+def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | None = None,
+               core: tuple[np.ndarray, float] | None = None):
+    """A tree holding only the goal cycle: one piece that hands over to itself through the impact.
+    ``core`` = (S on the piece's grid, level): the invariant set success is judged by (default:
+    the piece's own funnel)."""
     from .tree import Piece, Tree
     return Tree(sys, [Piece(sol, np.asarray(rho, float), 0, next_piece=0, next_index=0, impact=True)],
-                dict(meta or {}))
+                dict(meta or {}), core=core)
 
 
 def cycle_shape(sys: System, sol: GridSolution, jump: str = "saltation", decay: float = 0.4,
@@ -264,27 +271,162 @@ def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
     raise RuntimeError(f"the cycle's funnel fails its return-map check at every level down to {levels[-1]:g}")
 
 
-def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0):
-    """Everything the tree needs of its goal: the gait, its controller (Alg. 1) and its verified
-    funnel.  Returns (limit cycle, funnel grid with the funnel's shape as S, rho, info)."""
+def basin_shape(sys: System, sol: GridSolution) -> GridSolution:
+    """The basin's quadratic form: the same at every phase, each coordinate scaled by the
+    sampling region's margin around the gait (``sys.REGION_MARGIN``), so that level c holds the
+    states within sqrt(c) margins of the gait.  Measured on the gait (seed 5, 400 probe states per
+    scale): at its certified level this form holds 39 % of the states within 0.05 margins of the
+    gait, against 0 % for :func:`cycle_shape`'s noise-shaped form at its core level, which is
+    a needle in the directions that the hip torque cannot reach in one step."""
+    G, n = len(sol.t), sys.n
+    margin = np.asarray(getattr(sys, "REGION_MARGIN", np.ones(n)), float)
+    S = np.broadcast_to(np.diag(1.0 / margin ** 2), (G, n, n)).copy()
+    return GridSolution(sol.t, sol.x0, sol.u0, sol.xd0, S, np.zeros_like(S), sol.K)
+
+
+def basin_trials(sys: System, basin: GridSolution, levels: np.ndarray, core: tuple[np.ndarray, float],
+                 rng: np.random.Generator, periods: int = 10, stride: int = 6, per_start: int = 24,
+                 uniform_levels: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States of {V_basin <= levels[k]} at every ``stride``-th grid time k (2/3 on the boundary,
+    1/3 inside; or, with ``uniform_levels``, each on the boundary of a level drawn uniformly in
+    (0, levels[k]]) run under the cycle's controller for ``periods`` periods.  Returns (start grid
+    index, V at the start, success): no fall, and inside the core at the end of a period after
+    the first, with a strike in that period."""
+    from .funnel import boundary_points, ellipsoid_samples, unit_directions
+    from .policy import BatchPolicy
+    from .simulation import simulate
+    G, n = len(basin.t), sys.n
+    T = basin.t[-1] - basin.t[0]
+    X, k0 = [], []
+    for k in range(0, G - 1, stride):
+        c = levels[k]
+        if uniform_levels:
+            lv = c * rng.uniform(0.0, 1.0, per_start)
+            dirs = unit_directions(n, per_start, rng)[2 * n:]
+            pts = np.sqrt(lv)[:, None] * boundary_points(basin.S[k], 1.0, dirs)
+        else:
+            nb = per_start * 2 // 3
+            pts = np.concatenate([boundary_points(basin.S[k], c, unit_directions(n, nb, rng)[2 * n:]),
+                                  ellipsoid_samples(basin.S[k], c, per_start - nb, rng)])
+        X.append(basin.x0[k] + pts)
+        k0.append(np.full(len(pts), k))
+    X, k0 = np.concatenate(X), np.concatenate(k0)
+    keep = sys.admissible(X)
+    X, k0 = X[keep], k0[keep]
+    pol = BatchPolicy(cycle_tree(sys, basin, levels), relookup=False)
+    pol.reset(len(X))
+    pol.start_at(k0)
+    judge = cycle_tree(sys, basin, levels, core=core)
+    d = sys.wrap(X - basin.x0[k0])
+    V0 = np.einsum("bi,bij,bj->b", d, basin.S[k0], d)
+    # period by period; a state that has struck and is inside the core at the end of a period is
+    # done (the core maps into itself: :func:`cycle_funnel`), one that fell has failed
+    ok = np.zeros(len(X), dtype=bool)
+    live = np.arange(len(X))
+    x = X.copy()
+    for j in range(periods):
+        roll = simulate(sys, pol, x, T, sys.control_dt, t0=j * T)
+        done = cycle_success(judge, roll, min_steps=1) if j > 0 else np.zeros(len(live), dtype=bool)
+        ok[live[done]] = True
+        go = ~done & ~roll.fallen
+        live, x = live[go], roll.x[go, -1]
+        pol.select(go)
+        if not len(live):
+            break
+    return k0, V0, ok
+
+
+def cycle_basin(sys: System, basin: GridSolution, core: tuple[np.ndarray, float],
+                rng: np.random.Generator, c_max: float = 0.02, periods: int = 10, stride: int = 6,
+                max_rounds: int = 16, shrink: float = 0.8) -> tuple[np.ndarray, dict]:
+    """The basin's level rho(t), phase by phase: one round of states at levels spread over
+    (0, c_max] at every ``stride``-th grid time, each such time's level set just below its
+    smallest failing state, then rounds on the boundary and inside until two in a row have no
+    failure (a failure lowers its phase's level below it).  Between the tested times rho is the
+    smaller of its two neighbours'.  Falsification by rollouts (Reist & Tedrake's idea, for the
+    goal), not a proof: ``lqrtree evaluate`` measures what it buys.  Phase by phase because the
+    walker's margin differs along the step: right after the strike a stance-rate deficit of 4 %
+    of the region's margin stalls it over the stance foot."""
+    G = len(basin.t)
+    tested = np.arange(0, G - 1, stride)
+    level = np.full(G, c_max)
+
+    def lower(k0, V0, ok):
+        for k in np.unique(k0[~ok]):
+            level[k] = min(level[k], shrink * float(V0[(k0 == k) & ~ok].min()))
+
+    def spread(lv):
+        """rho on the whole grid: each tested time's level, the smaller neighbour's in between."""
+        vals = lv[tested]
+        nxt = np.append(vals[1:], vals[0])          # the step is periodic
+        idx = np.minimum(np.arange(G) // stride, len(tested) - 1)
+        out = np.minimum(vals[idx], nxt[idx])
+        out[tested] = vals
+        return out
+
+    k0, V0, ok = basin_trials(sys, basin, spread(level), core, rng, periods, stride, uniform_levels=True)
+    lower(k0, V0, ok)
+    rounds = [{"states": int(len(ok)), "failed": int((~ok).sum()), "spread": True}]
+    clean = 0
+    while clean < 2 and len(rounds) < max_rounds:
+        k0, V0, ok = basin_trials(sys, basin, spread(level), core, rng, periods, stride)
+        rounds.append({"states": int(len(ok)), "failed": int((~ok).sum())})
+        if ok.all():
+            clean += 1
+        else:
+            clean = 0
+            lower(k0, V0, ok)
+    rho = spread(level)
+    if clean < 2:
+        raise RuntimeError(f"the cycle's basin did not settle in {max_rounds} rounds "
+                           f"(levels {rho.min():.3g} to {rho.max():.3g}; {rounds})")
+    return rho, {"level": float(rho.min()), "level_max": float(rho.max()), "verifier": "rollouts into the core",
+                 "periods": periods, "shape": "region margins", "rounds": rounds}
+
+
+@dataclass
+class GoalCycle:
+    """The goal of a walker's tree: the gait, its basin funnel (``funnel``, ``rho``; what the
+    tree grows from), its certified invariant core (``core`` = (S, level); where success is
+    judged) and what was measured on the way (``info``)."""
+
+    system: System
+    cycle: LimitCycle
+    funnel: GridSolution
+    rho: np.ndarray
+    core: tuple[np.ndarray, float]
+    info: dict
+
+    def tree(self):
+        return cycle_tree(self.system, self.funnel, self.rho, {"goal": self.info}, core=self.core)
+
+
+def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0) -> GoalCycle:
+    """Everything the tree needs of its goal: the gait, its controller (Alg. 1), its certified
+    core (:func:`cycle_funnel`) and its basin (:func:`cycle_basin`)."""
     from .verification import VerifierOptions
     gait = gait or GaitOptions()
     cycle = find_limit_cycle(sys, gait, seed=seed)
     sol, info = periodic_tvlqr(sys, cycle, gait)
     shaped = cycle_shape(sys, sol, jump="resync")
-    rho, finfo = cycle_funnel(sys, shaped, verifier_options or VerifierOptions(),
-                              np.random.default_rng([seed, 17]))
-    return cycle, shaped, rho, {"riccati": info, "funnel": finfo, **cycle.summary()}
+    rng = np.random.default_rng([seed, 17])
+    rho_core, finfo = cycle_funnel(sys, shaped, verifier_options or VerifierOptions(), rng)
+    core = (shaped.S, float(rho_core[0]))
+    basin = basin_shape(sys, sol)
+    rho, binfo = cycle_basin(sys, basin, core, rng)
+    return GoalCycle(sys, cycle, basin, rho, core, {"riccati": info, "funnel": finfo, "basin": binfo,
+                                                    **cycle.summary()})
 
 
 def cycle_success(tree, roll, min_steps: int = 10) -> np.ndarray:
     """SPEC §3 success for a walker: at least ``min_steps`` heel strikes without a fall, and the
-    final state inside the limit cycle's funnel at the time of the cycle that best fits it (found
-    by a fine scan, then Newton steps along the nominal's velocity: the funnel is thin enough along
-    the flow that a millisecond off reads as outside)."""
+    final state inside the limit cycle's invariant funnel (the core, ``tree.core``) at the time of
+    the cycle that best fits it (found by a fine scan of V, then Newton steps along the nominal's velocity: the funnel is thin enough
+    along the flow that a millisecond off reads as outside)."""
     from .policy import _hermite
     goal = tree.pieces[0]
     sol = goal.sol
+    core_S, core_c = tree.core if tree.core is not None else (sol.S, None)
     G = len(sol.t)
     h = sol.t[1] - sol.t[0]
     T = sol.t[-1] - sol.t[0]
@@ -301,19 +443,30 @@ def cycle_success(tree, roll, min_steps: int = 10) -> np.ndarray:
         x0 = x0 + late[:, None] * sol.xd0[-1]
         xd = (1 - a)[:, None] * sol.xd0[i0] + a[:, None] * sol.xd0[i0 + 1]
         near = np.where(a < 0.5, i0, i0 + 1)
-        return x0, xd, sol.S[near], (1 - a) * goal.rho[i0] + a * goal.rho[i0 + 1]
+        rho = (1 - a) * goal.rho[i0] + a * goal.rho[i0 + 1] if core_c is None else np.full(len(tau), core_c)
+        return x0, xd, core_S[near], rho
 
     x_end = roll.x[:, -1]
-    grid = np.linspace(0, 1.1 * T, 8 * G)
-    xg = nominal(grid)[0]
-    d2 = np.sum((x_end[:, None, :] - xg[None]) ** 2, axis=2)
-    tau = grid[np.argmin(d2, axis=1)]
+    wrap = tree.system.wrap
+    # a scan of V itself (the core's form is conditioned ~1e5: the Euclidean nearest time can sit
+    # where V is far above its least value), then Newton steps, keeping the smaller V
+    grid = np.linspace(0, 1.1 * T, 16 * G)
+    xg, _, Sg, rg = nominal(grid)
+    V = np.empty(len(x_end))
+    tau = np.empty(len(x_end))
+    for a in range(0, len(x_end), 64):
+        d = wrap(x_end[a:a + 64, None, :] - xg[None])
+        Vg = np.einsum("bgi,gij,bgj->bg", d, Sg, d) / rg[None]
+        best = np.argmin(Vg, axis=1)
+        tau[a:a + 64], V[a:a + 64] = grid[best], Vg[np.arange(len(best)), best]
+    t_n = tau.copy()
     for _ in range(3):
-        x0, xd, S, rho = nominal(tau)
-        d = x_end - x0
-        tau = np.clip(tau + np.einsum("bi,bij,bj->b", xd, S, d) /
+        x0, xd, S, rho = nominal(t_n)
+        d = wrap(x_end - x0)
+        t_n = np.clip(t_n + np.einsum("bi,bij,bj->b", xd, S, d) /
                       np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12), 0, 1.1 * T)
-    x0, _, S, rho = nominal(tau)
-    d = tree.system.wrap(x_end - x0)
-    inside = np.einsum("bi,bij,bj->b", d, S, d) <= rho
+    x0, _, S, rho = nominal(t_n)
+    d = wrap(x_end - x0)
+    V = np.minimum(V, np.einsum("bi,bij,bj->b", d, S, d) / rho)
+    inside = V <= 1.0
     return (roll.impacts >= min_steps) & ~roll.fallen & inside

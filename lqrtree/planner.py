@@ -112,12 +112,11 @@ def _falsifies(sys: System, opts: BuildOptions) -> bool:
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
     """A tree holding only the goal: the LQR at the fixed point and its region of attraction."""
     if sys.x_goal is None:
-        # a limit cycle: one piece that hands over to itself through the impact; its funnel is
-        # certified on the return map (lqrtree.limit_cycle), whatever the branches' verifier
-        from .limit_cycle import cycle_tree, goal_cycle
-        _, shaped, rho, info = goal_cycle(sys, verifier_options=opts.verifier_options,
-                                          seed=int(rng.integers(2**31)))
-        return cycle_tree(sys, shaped, rho, {"goal": info})
+        # a limit cycle: one piece that hands over to itself through the impact; its core is
+        # certified on the return map and its basin by rollouts into the core
+        # (lqrtree.limit_cycle), whatever the branches' verifier
+        from .limit_cycle import goal_cycle
+        return goal_cycle(sys, verifier_options=opts.verifier_options, seed=int(rng.integers(2**31))).tree()
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
     vo = opts.verifier_options

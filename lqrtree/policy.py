@@ -64,6 +64,11 @@ class BatchPolicy:
         self.by_cost = tree.meta.get("lookup") == "cost_to_go"
         if self.sys.outside_fallback == "goal" and (self.allowed & goal_rows).any():
             self.out_allowed = self.allowed & goal_rows
+        # a loop on a limit cycle's own piece stays on it: the cycle's basin is certified by
+        # rollouts that never switch (states leave the region-shaped basin for a while on their
+        # way into the core), and switching from it to branches was measured to hurt (states
+        # inside branch funnels of a 41-node tree: 0.83 success with switching, see README)
+        self.stay = np.array([p.node == 0 and not p.stationary for p in tree.pieces])
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
@@ -76,6 +81,11 @@ class BatchPolicy:
         self.t_prev = np.zeros(batch)
         self.u_prev = np.zeros((batch, self.sys.m))
         self.last_lookup = np.full(batch, -np.inf)
+
+    def select(self, keep: np.ndarray) -> None:
+        """Keep only the closed loops ``keep`` (a mask or indices), in that order."""
+        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup"):
+            setattr(self, name, getattr(self, name)[keep])
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
@@ -236,7 +246,7 @@ class BatchPolicy:
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
         # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
         # the whole tree; doing it at every sample made walker evaluations ten times slower)
-        outside &= t - self.last_lookup >= self.relookup_period_s
+        outside &= (t - self.last_lookup >= self.relookup_period_s) & ~self.stay[self.piece]
         if self.relookup and outside.any():
             self.last_lookup[outside] = t[outside]
             # left the current funnel (noise, a push): switch if another funnel holds the state
@@ -364,7 +374,7 @@ class TreeController:
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if (self._b.relookup and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho
+        if (self._b.relookup and not b.stay[self._p] and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho
                 and t - self._last_lookup >= self._b.relookup_period_s):
             self._last_lookup = t
             # pushed out of the funnel being tracked: take another one if it holds the state

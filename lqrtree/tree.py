@@ -49,6 +49,9 @@ class Tree:
     system: System
     pieces: list[Piece] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
+    #: limit-cycle goals: (S on the goal piece's grid, level) of the cycle's invariant core, where
+    #: success is judged; the goal piece's own funnel is its (larger) basin.  None: the goal funnel
+    core: tuple[np.ndarray, float] | None = None
 
     def __post_init__(self):
         self._flat = None
@@ -173,8 +176,12 @@ class Tree:
         arrays["piece_table"] = np.array(
             [[p.node, p.next_piece, p.next_index, int(p.impact), int(p.stationary)] for p in self.pieces],
             dtype=np.int64).reshape(-1, 5)
+        if self.core is not None:
+            arrays["goal_core_S"] = np.asarray(self.core[0], float)
         meta = dict(self.meta, format=FORMAT, format_version=FORMAT_VERSION, version=__version__,
                     system=self.system.name)
+        if self.core is not None:
+            meta["goal_core_level"] = float(self.core[1])
         arrays["metadata"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         d = os.path.dirname(os.path.abspath(path))
         os.makedirs(d, exist_ok=True)
@@ -230,11 +237,18 @@ def load(path: str | os.PathLike) -> Tree:
             a, b = offs[i], offs[i + 1]
             sol = GridSolution(*(data[k][a:b] for k in _PIECE_FIELDS))
             pieces.append(Piece(sol, data["rho"][a:b], int(node), int(nxt), int(nidx), bool(imp), bool(stat)))
+        core = None
+        if "goal_core_S" in data:
+            cS, cl = data["goal_core_S"], meta.get("goal_core_level")
+            if (cS.shape != (offs[1], n, n) or not np.all(np.isfinite(cS))
+                    or not isinstance(cl, (int, float)) or not cl > 0):
+                raise TreeFileError(f"{path}: the goal's core is malformed")
+            core = (cS, float(cl))
     except KeyError as exc:
         raise TreeFileError(f"{path}: missing entry {exc}") from None
     except ValueError as exc:
         if isinstance(exc, TreeFileError):
             raise
         raise TreeFileError(f"{path}: {exc}") from None
-    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
-    return Tree(system, pieces, meta)
+    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version", "goal_core_level")}
+    return Tree(system, pieces, meta, core)

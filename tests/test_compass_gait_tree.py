@@ -3,7 +3,8 @@ tree grown around the gait whose funnels keep their promise."""
 import numpy as np
 import pytest
 
-from lqrtree.limit_cycle import cycle_success, cycle_tree, goal_cycle, return_map_ok
+from lqrtree.control import GridSolution
+from lqrtree.limit_cycle import cycle_success, goal_cycle, return_map_ok
 from lqrtree.funnel import ellipsoid_samples
 from lqrtree.policy import BatchPolicy
 from lqrtree.simulation import simulate
@@ -22,7 +23,7 @@ def goal(walker):
 
 
 def test_region_holds_the_gait_with_specs_margins(walker, goal):
-    cycle, shaped, rho, info = goal
+    cycle, shaped = goal.cycle, goal.funnel
     x = cycle.trajectory.segments[0].x
     lo, hi = walker.sample_region.low, walker.sample_region.high
     assert np.all(x.min(0) - [0.2, 0.2, 1.5, 1.5] >= lo - 1e-9)
@@ -47,8 +48,8 @@ def test_only_admissible_states_are_drawn(walker):
 
 
 def test_policy_restarts_its_clock_at_the_strike_not_the_sample(walker, goal):
-    _, shaped, rho, _ = goal
-    tree = cycle_tree(walker, shaped, rho)
+    shaped = goal.funnel
+    tree = goal.tree()
     pol = BatchPolicy(tree, relookup=False)
     pol.reset(1)
     pol.start_at(np.array([60]))
@@ -62,25 +63,46 @@ def test_policy_restarts_its_clock_at_the_strike_not_the_sample(walker, goal):
     assert abs(clock - (roll.t[-1] - t_imp)) < 0.05 * dt
 
 
-def test_cycle_funnel_is_certified_and_sound(walker, goal):
-    _, shaped, rho, info = goal
-    c = info["funnel"]["level"]
-    assert info["funnel"]["verifier"] == "return-map sampling"
-    assert 1e-3 < c < 1.0 and np.allclose(rho, c)
+def test_cycle_core_is_certified_and_the_basin_walks_into_it(walker, goal):
+    core_S, c = goal.core
+    info = goal.info
+    assert info["funnel"]["verifier"] == "return-map sampling" and info["funnel"]["level"] == c
+    assert 1e-3 < c < 1.0
+    shaped = GridSolution(goal.funnel.t, goal.funnel.x0, goal.funnel.u0, goal.funnel.xd0, core_S,
+                          np.zeros_like(core_S), goal.funnel.K)
     ok, rep = return_map_ok(walker, shaped, c, VerifierOptions(), np.random.default_rng(123))
     assert ok, rep
-    # soundness: states drawn inside the funnel at random times walk 10 steps and end inside it
+    # the basin is larger than the core: it holds states within a few hundredths of the margins
+    b = info["basin"]["level"]
+    assert goal.rho.min() == b > 1e-3 and goal.rho.max() <= 0.02
+    tree = goal.tree()
+    probe = goal.funnel.x0[::10] + 0.02 * walker.REGION_MARGIN * np.array([1, -1, 1, -1])
+    assert all(tree.contains(x) for x in probe)
+    # soundness: states drawn inside the basin at random times walk 10 steps and end in the core
     rng = np.random.default_rng(5)
-    k = rng.integers(0, len(shaped.t) - 1, 150)
-    X = np.stack([shaped.x0[j] + ellipsoid_samples(shaped.S[j], c, 1, rng)[0] for j in k])
+    k = rng.integers(0, len(goal.funnel.t) - 1, 150)
+    X = np.stack([goal.funnel.x0[j] + ellipsoid_samples(goal.funnel.S[j], goal.rho[j], 1, rng)[0] for j in k])
     keep = walker.admissible(X)
     X, k = X[keep], k[keep]
-    tree = cycle_tree(walker, shaped, rho)
     pol = BatchPolicy(tree)
     pol.reset(len(X))
     pol.start_at(k)
     roll = simulate(walker, pol, X, 9.5, walker.control_dt)
     assert cycle_success(tree, roll).mean() >= 0.99
+    # the core is much thinner than the basin right after the strike (where success is judged, a
+    # state in the basin may not have converged yet)
+    x_out = goal.funnel.x0[0] + np.sqrt(0.5 * b) * walker.REGION_MARGIN * np.array([1, 0, 0, 0])
+    d = x_out - goal.funnel.x0[0]
+    assert d @ core_S[0] @ d > c and tree.contains(x_out)
+
+
+def test_tree_file_keeps_the_goals_core(walker, goal, tmp_path):
+    import lqrtree
+    tree = goal.tree()
+    tree.save(tmp_path / "t.npz")
+    back = lqrtree.load(tmp_path / "t.npz")
+    np.testing.assert_array_equal(back.core[0], goal.core[0])
+    assert back.core[1] == goal.core[1] and "goal_core_level" not in back.meta
 
 
 @pytest.fixture(scope="module")
@@ -143,8 +165,8 @@ def test_states_in_no_funnel_follow_the_gaits_own_controller(small_tree, walker)
 def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, monkeypatch):
     from lqrtree import planner
     from lqrtree.trajopt import CollocationResult
-    _, shaped, rho, _ = goal
-    tree = cycle_tree(walker, shaped, rho)
+    shaped = goal.funnel
+    tree = goal.tree()
     snap = planner._snapshot(tree)
     targets = []
 

@@ -334,11 +334,15 @@ class CompassGait(System):
 
     def impact_detected(self, x_prev, x):
         """From a state stream alone: the legs' angles swapped between two samples (the angles
-        are continuous except at heel strike, where they trade places)."""
+        are continuous except at heel strike, where they trade places), from swing leg in front
+        (th_sw < th_st, the strike's side of the guard) to swing leg behind.  Legs passing each
+        other at mid-stance, each moving by about as much as the other, also read as a swap, but
+        from behind to in front: measured on a 41-node tree, 10 of 287 states drawn in branch
+        funnels "struck" there without the direction test, and fell."""
         x_prev, x = np.asarray(x_prev, float), np.asarray(x, float)
         same = np.abs(x[..., 0] - x_prev[..., 0]) + np.abs(x[..., 1] - x_prev[..., 1])
         swapped = np.abs(x[..., 0] - x_prev[..., 1]) + np.abs(x[..., 1] - x_prev[..., 0])
-        return swapped < 0.5 * same
+        return (swapped < 0.5 * same) & (x_prev[..., 0] < x_prev[..., 1]) & (x[..., 0] > x[..., 1])
 
     def draw(self, ax, x):
         """Stick figure: stance leg (blue), swing leg (red), hip mass, ground."""
