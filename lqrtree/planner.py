@@ -368,10 +368,12 @@ class BuildReport:
 
 
 def build(system: System | str, opts: BuildOptions | None = None, *, progress=None,
-          checkpoint=None, checkpoint_every_s: float = 30.0) -> tuple[Tree, BuildReport]:
+          checkpoint=None, checkpoint_every_s: float = 30.0, goal: Tree | None = None) -> tuple[Tree, BuildReport]:
     """Grow a tree (Alg. 2).  ``progress(report)`` is called after each sample;
     ``checkpoint(tree, report)`` now and then and at the end.  Ctrl-C stops cleanly: the partial
-    tree and its report are returned with ``interrupted=True``."""
+    tree and its report are returned with ``interrupted=True``.  ``goal``: a tree holding only
+    the goal, as :func:`goal_tree` makes it, to grow from instead of making one (a walker's goal
+    takes about two minutes)."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
     if opts.verifier not in ver.VERIFIERS:
@@ -380,7 +382,11 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     rep = BuildReport(sys.name, opts.verifier, opts.seed)
     rng = np.random.default_rng(opts.seed)
     tv = time.perf_counter()
-    tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
+    if goal is not None:
+        tree = Tree(sys, [Piece(p.sol, p.rho.copy(), 0, p.next_piece, p.next_index, p.impact, p.stationary)
+                          for p in goal.pieces], dict(goal.meta), goal.core)
+    else:
+        tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
     rep.time_breakdown_s["verify"] += time.perf_counter() - tv
     tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
     falsify = _falsifies(sys, opts)

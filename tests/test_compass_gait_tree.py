@@ -106,17 +106,17 @@ def test_tree_file_keeps_the_goals_core(walker, goal, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def small_tree(walker):
+def small_tree(walker, goal):
     from lqrtree.planner import build
-    opts = walker.build_options(max_iter=12, seed=1)
-    tree, rep = build(walker, opts)
+    opts = walker.build_options(max_iter=12, max_samples=30, seed=1)
+    tree, rep = build(walker, opts, goal=goal.tree())
     return tree, rep
 
 
 def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker, tmp_path):
     import lqrtree
     tree, rep = small_tree
-    assert rep.nodes == tree.n_nodes >= 1 and rep.samples >= 12
+    assert rep.nodes == tree.n_nodes >= 2 and rep.samples >= 12
     assert tree.meta["goal"]["funnel"]["verifier"] == "return-map sampling"
     path = tmp_path / "tree.npz"
     tree.save(str(path))
@@ -183,3 +183,12 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
     fl = tree.flat()
     rows = [int(np.argmin(np.abs(fl["x0"] - x).sum(1))) for x in targets]
     assert len(set(rows)) == len(rows)
+
+
+def test_legs_passing_at_mid_stance_are_not_a_strike(walker):
+    # legs crossing, each moving as much as the other, trade their angles between two samples
+    prev, now = np.array([0.054, 0.046, -2.0, 1.5]), np.array([0.046, 0.054, -2.0, 1.5])
+    assert not walker.impact_detected(prev, now)
+    # a heel strike: swing foot in front before, behind after (the legs relabelled)
+    pre = np.array([-0.176, 0.176, 3.6, 1.1])
+    assert walker.impact_detected(pre, walker.reset(pre))
