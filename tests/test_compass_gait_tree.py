@@ -151,15 +151,20 @@ def test_single_state_controller_matches_the_batch_policy_on_a_walker(small_tree
         xs = _step_hybrid(walker, xs[None], u1[None], dt)[0][0]
 
 
-def test_states_in_no_funnel_follow_the_gaits_own_controller(small_tree, walker):
+def test_states_in_no_funnel_follow_the_funnel_of_least_v_over_rho(small_tree, walker):
     tree, _ = small_tree
     from lqrtree.policy import BatchPolicy
     pol = BatchPolicy(tree)
     X = walker.sample_states(walker.eval_region, np.random.default_rng(9), 200)
     outside = np.array([not tree.contains(x) for x in X])
-    rows = pol.lookup(X[outside])
     assert outside.sum() > 100
-    assert all(tree.pieces[p].node == 0 for p in tree.flat()["piece"][rows])
+    rows = pol.lookup(X[outside])
+    fl = tree.flat()
+    for x, r in zip(X[outside], rows):
+        ratio = tree.values(x) / np.where(fl["rho"] > 0, fl["rho"], np.nan)
+        assert ratio[r] == np.nanmin(ratio)
+    root = BatchPolicy(tree, root_only=True).lookup(X[outside])
+    assert all(tree.pieces[p].node == 0 for p in fl["piece"][root])
 
 
 def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, monkeypatch):
