@@ -287,7 +287,7 @@ def cmd_limit_cycle(a) -> int:
     from .plots import plot_cycle
     plot_cycle(sys_, sol, rho, os.path.join(a.out, "limit_cycle.png"), title=
                f"{sys_.name} limit cycle: period {cycle.period:.3f} s, step {cycle.step_length:.2f} m, "
-               f"speed {cycle.speed:.2f} m/s")
+               f"speed {cycle.speed:.2f} m/s; shaded: the basin (rollouts into the core)")
     print(json.dumps(summary))
     return 0
 
