@@ -39,7 +39,10 @@ class VerifierOptions:
     goal_horizon_s: float = 5.0  #: rollout length for the goal (simulation verifier)
     impact_window: float = 0.1   #: fraction of a piece simulated on each side of an impact
     impact_samples: int = 200    #: states per start time of the impact check
-    level_bisection_steps: int = 14
+    #: bisection steps in log c of a pre-impact piece's end level (hybrid_rho): 7 narrow a bracket
+    #: of ~1e6 to ~11 % of the level, at half the impact checks of 14 (the walker's builds spent
+    #: 82-91 % of their time verifying)
+    level_bisection_steps: int = 7
     # sos verifier (lqrtree.sos)
     sos_taylor_degree: int = 3   #: degree of the Taylor model of the closed loop
     sos_time_stride: int = 4     #: SOS conditions at every this-many-th grid point (and the last)
