@@ -31,11 +31,12 @@ def json_safe(obj):
 def default_horizon(tree: Tree) -> float:
     tgo = float(np.max(tree.flat()["tgo"])) if len(tree.pieces) else 0.0
     settle = tree.system.settle_s
-    basin = tree.meta.get("goal", {}).get("basin") if isinstance(tree.meta.get("goal"), dict) else None
-    if basin and "periods" in basin and "period_s" in tree.meta["goal"]:
+    goal = tree.meta.get("goal")
+    basin = goal.get("basin") if isinstance(goal, dict) else None
+    if basin and "periods" in basin and "period_s" in goal:
         # a walker's basin promises the core within this many periods of entering it: the
         # horizon gives every funnel's promise that long after its branch ends
-        settle = max(settle, basin["periods"] * tree.meta["goal"]["period_s"])
+        settle = max(settle, basin["periods"] * goal["period_s"])
     return max(tree.system.eval_horizon_s, tgo + settle + 1.0)
 
 

@@ -314,10 +314,11 @@ def basin_trials(sys: System, basin: GridSolution, levels: np.ndarray, core: tup
     X, k0 = np.concatenate(X), np.concatenate(k0)
     keep = sys.admissible(X)
     X, k0 = X[keep], k0[keep]
-    pol = BatchPolicy(cycle_tree(sys, basin, levels), relookup=False)
+    # one tree runs the loops (its basin funnel) and judges them (its core)
+    judge = cycle_tree(sys, basin, levels, core=core)
+    pol = BatchPolicy(judge, relookup=False)
     pol.reset(len(X))
     pol.start_at(k0)
-    judge = cycle_tree(sys, basin, levels, core=core)
     d = sys.wrap(X - basin.x0[k0])
     V0 = np.einsum("bi,bij,bj->b", d, basin.S[k0], d)
     # period by period; a state that has struck and is inside the core at the end of a period is
