@@ -3,8 +3,10 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
-SYSTEM ?= pendulum
-BUILD_ARGS ?=
+# the main job is the walker's tree; its build does not converge within 10 minutes on a 2-core
+# machine yet, so the demo caps it there (the tree so far is saved; report.json says converged: false)
+SYSTEM ?= compass-gait
+BUILD_ARGS ?= --time-limit 600
 
 .PHONY: setup demo test clean
 

@@ -10,6 +10,10 @@ trajopt_share, verify_share, success_fraction, in_funnel_success_fraction, ...) 
 A cell that cannot run yet is written with its reason instead of numbers.
 --import FILE... takes cells from benchmarks/acceptance.py results (the same build and
 evaluation); with --merge, cells run or imported now replace their old rows.
+--soundness runs nothing new: for every row whose tree is still on disk (out/table1/, out/bench/;
+recognised by its build report's samples and nodes) it draws 1000 states inside the tree's funnels
+(`lqrtree evaluate --inside`, seed 0) and adds their success rate: a region draw leaves a walker's
+tree with a handful of in-funnel states, too few to say anything.
 """
 import argparse
 import fcntl
@@ -39,6 +43,8 @@ ap.add_argument("--merge", action="store_true",
 ap.add_argument("--import", dest="imports", nargs="*", default=[], metavar="JSON",
                 help="take cells from benchmarks/acceptance.py result files instead of running them "
                      "(the same build and evaluation: seed, MAXITER, 1000 states of seed 0)")
+ap.add_argument("--soundness", action="store_true",
+                help="add the success of 1000 states drawn inside each kept tree's funnels (runs no build)")
 ap.add_argument("--render", action="store_true",
                 help="run nothing: rewrite table1.md from table1.json (with --merge)")
 a = ap.parse_args()
@@ -76,7 +82,7 @@ for path in a.imports:
                  "max_iter": d.get("max_iter", 500), "commit": d.get("commit"),
                  "time_limit_s": d.get("time_limit_s"), "source": os.path.basename(path),
                  "paper": paper_cell(b["system"], b["verifier"]), **figures(b, e)})
-for system in (a.systems.split(",") if not (a.imports or a.render) else []):
+for system in (a.systems.split(",") if not (a.imports or a.render or a.soundness) else []):
     for verifier in a.verifiers.split(","):
         row = {"system": system, "verifier": verifier, "seed": a.seed, "max_iter": max_iter,
                "commit": git_rev(), "time_limit_s": a.time_limit}
@@ -97,6 +103,29 @@ for system in (a.systems.split(",") if not (a.imports or a.render) else []):
         rows.append(row)
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k != "paper"}, flush=True)
 
+if a.soundness:
+    import glob
+    import json
+    from lqrtree.tree import load
+    with open(os.path.join(RESULTS, "table1.json")) as fh:
+        rows = json.load(fh)
+    a.merge = False
+    trees = {}
+    for path in sorted(glob.glob("out/table1/*/tree.npz") + glob.glob("out/bench/*/tree.npz")):
+        t = load(path)
+        br = t.meta.get("build_report", {})
+        trees.setdefault((t.system.name, br.get("verifier"), br.get("samples"), br.get("nodes")), (path, t))
+    for r in rows:
+        hit = trees.get((r["system"], r["verifier"], r.get("samples"), r.get("nodes")))
+        if hit is None:
+            r["funnel_draw"] = {"not_run": "tree not kept"}
+            continue
+        e = evaluate(hit[1], 1000, 0, inside=True)
+        r["funnel_draw"] = {"samples": e["samples"], "success_fraction": e["success_fraction"],
+                            "root_only_success_fraction": e["root_only_success_fraction"],
+                            "tree": hit[0], "commit": git_rev()}
+        print(r["system"], r["verifier"], r["funnel_draw"], flush=True)
+
 name = "table1_quick" if a.quick else "table1"
 # cells run by separate processes side by side merge one at a time
 lock = open(os.path.join(RESULTS, ".table1.lock"), "w")
@@ -114,8 +143,19 @@ fmt = lambda v, f="{:.3f}": "—" if v is None else (f.format(v) if isinstance(v
 lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed})", "",
          "A build stopped by its time limit before MAXITER consecutive covered-or-failed samples says "
          "'no' under converged.", "",
-         "| system | verifier | samples | nodes | converged | planning time | trajopt share | verify share | success | in-funnel success | goal alone | paper (samples / nodes / time) | commit |",
-         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+         "'in-funnel success' is over the evaluation's states that lie in a funnel (how many: the "
+         "JSON's in_funnel_fraction); 'drawn in funnels' draws 1000 states inside the funnels "
+         "themselves (`evaluate --inside`), with the goal's controller alone from the same states "
+         "after the slash.", "",
+         "| system | verifier | samples | nodes | converged | planning time | trajopt share | verify share | success | in-funnel success | drawn in funnels: tree / goal alone | goal alone | paper (samples / nodes / time) | commit |",
+         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def drawn(r):
+    fd = r.get("funnel_draw") or {}
+    if "success_fraction" not in fd:
+        return "—"
+    return f"{fmt(fd['success_fraction'])} / {fmt(fd['root_only_success_fraction'])}"
+
+
 for r in rows:
     p = r["paper"]
     paper = f"{p['samples']} / {p['nodes']} / {p['planning_time']}" if p else "—"
@@ -123,7 +163,7 @@ for r in rows:
     conv = "—" if r.get("converged") is None else ("yes" if r["converged"] else "no")
     lines.append(f"| {r['system']} | {r['verifier']} | {fmt(r['samples'])} | {fmt(r['nodes'])} | {conv} | {t} | "
                  f"{fmt(r['trajopt_share'], '{:.0%}')} | {fmt(r['verify_share'], '{:.0%}')} | "
-                 f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | "
+                 f"{fmt(r['success_fraction'])} | {fmt(r['in_funnel_success_fraction'])} | {drawn(r)} | "
                  f"{fmt(r.get('root_only_success_fraction'))} | {paper} | {r.get('commit', '—')} |")
 notes = [f"- {r['system']} / {r['verifier']}: {r['not_run']}" for r in rows if r.get("not_run")]
 notes += [f"- {r['system']} / {r['verifier']}: evaluated on {r['eval_samples']} states"

@@ -108,6 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=_int("--seed"), required=True)
     e.add_argument("--noise", type=_nonneg_float("--noise"), default=0.0, metavar="SIGMA",
                    help="white noise on the velocities' derivative (SPEC §6; default 0)")
+    e.add_argument("--inside", action="store_true",
+                   help="draw the states inside the tree's funnels, not from the evaluation region "
+                        "(measures the certificates' soundness on as many states as --samples)")
     e.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -202,7 +205,7 @@ def cmd_build(a) -> int:
 def cmd_evaluate(a) -> int:
     from .evaluation import evaluate, json_safe
     tree = _load(a.dir)
-    res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet)
+    res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet, inside=a.inside)
     if a.json:
         print(json.dumps(json_safe(res), allow_nan=False))
     else:

@@ -5,6 +5,11 @@ last ``settle_s`` seconds of the horizon.  Success (limit cycle): at least ``min
 without a fall and inside the cycle's funnel at the end.  ``in_funnel_success_fraction`` is the
 success rate over the states that the tree claims (tree.contains), the soundness figure of the
 certificates; ``root_only_success_fraction`` runs the goal controller alone from the same states.
+
+With ``inside=True`` the states are drawn inside the funnels instead (a funnel slice chosen
+uniformly over the tree's knots, then uniformly in its ellipsoid): a region draw puts few states
+in thin funnels (a walker's tree holds well under 1 % of its region), too few to measure
+soundness, which this draw measures on as many states as asked for.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import numpy as np
 
 from .policy import BatchPolicy
 from .simulation import simulate
+from .funnel import ellipsoid_samples
 from .tree import Tree
 
 
@@ -63,16 +69,33 @@ def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: floa
     return simulate(tree.system, pol, X0, duration, dt, sigma=sigma, rng=np.random.default_rng([seed, 7]))
 
 
+def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
+    """k admissible states drawn inside the tree's funnels: a knot uniformly among those with a
+    funnel (goal included), then a point uniformly in that knot's ellipsoid; draws that cannot
+    physically occur (a walker's foot below the ground: the ellipsoids of a pre-impact piece
+    reach across the guard) are drawn again."""
+    fl = tree.flat()
+    rows = np.nonzero(fl["rho"] > 0)[0]
+    if len(rows) == 0:
+        raise ValueError("the tree has no funnel to draw states from")
+    out = np.empty((0, fl["x0"].shape[1]))
+    while len(out) < k:
+        pick = rows[rng.integers(len(rows), size=k - len(out))]
+        X = np.stack([fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0] for r in pick])
+        out = np.concatenate([out, X[tree.system.admissible(X)]])
+    return out
+
+
 def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int = 250,
-             progress: bool = False) -> dict:
-    """The report of SPEC §3 ``evaluate``."""
+             progress: bool = False, inside: bool = False) -> dict:
+    """The report of SPEC §3 ``evaluate`` (``inside``: states drawn inside the funnels)."""
     t0 = time.perf_counter()
     sys = tree.system
     # a stream of its own: with default_rng(seed) a build and an evaluation of the same seed
     # would draw the same states, and the evaluation would test the build's own samples
     rng = np.random.default_rng([seed, 0xE7A1])
-    X0 = sys.sample_states(sys.eval_region, rng, samples)
-    inside = np.array([tree.contains(x) for x in X0], dtype=bool)
+    X0 = funnel_states(tree, rng, samples) if inside else sys.sample_states(sys.eval_region, rng, samples)
+    held = np.array([tree.contains(x) for x in X0], dtype=bool)
     ok = np.zeros(samples, dtype=bool)
     ok_root = np.zeros(samples, dtype=bool)
     from .progress import counter
@@ -86,13 +109,14 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     bar.close()
     return {
         "system": sys.name,
+        "draw": "funnels" if inside else "region",
         "samples": int(samples),
         "seed": int(seed),
         "noise_sigma": float(sigma),
         "success_fraction": float(ok.mean()) if samples else float("nan"),
-        "in_funnel_fraction": float(inside.mean()) if samples else float("nan"),
-        "in_funnel_success_fraction": float(ok[inside].mean()) if inside.any() else float("nan"),
+        "in_funnel_fraction": float(held.mean()) if samples else float("nan"),
+        "in_funnel_success_fraction": float(ok[held].mean()) if held.any() else float("nan"),
         "root_only_success_fraction": float(ok_root.mean()) if samples else float("nan"),
-        "in_funnel_samples": int(inside.sum()),
+        "in_funnel_samples": int(held.sum()),
         "wall_time_s": time.perf_counter() - t0,
     }

@@ -335,7 +335,8 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
                 break
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
                                      (vo.rho_floor, 1e3 * float(rhos[i + 1][0])),
-                                     piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng))
+                                     piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng),
+                                     sos_jump=opts.verifier == "sos")
     except Exception as exc:
         tm["verify"] = time.perf_counter() - t
         return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)

@@ -136,7 +136,11 @@ class Tree:
     def contains(self, x: np.ndarray) -> bool:
         """True when x lies in a verified funnel (at some time of some branch).  Funnels falsified
         by the tree's rollouts (simulation verifier) were tested only at states of the sampling
-        region, so outside it they claim nothing."""
+        region, so outside it they claim nothing.  A state that cannot physically occur (a
+        walker's swing foot below the ground in front) is in no funnel: the ellipsoids of a
+        pre-impact piece reach across the guard, but the mode's dynamics end there."""
+        if not self.system.admissible(np.asarray(x, float)):
+            return False
         if self.meta.get("lookup") == "cost_to_go":
             xw = self.system.wrap(np.asarray(x, float))
             if not self.system.sample_region.contains(xw):

@@ -274,13 +274,32 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
     return True
 
 
+def sos_jump_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution, rhoB: np.ndarray,
+                opt: VerifierOptions) -> bool:
+    """The ``sos`` verifier's jump condition: every slice of A's last ``impact_window`` that meets
+    the guard maps, through the reset's Taylor polynomial, into B's funnel at its start (where the
+    policy restarts its clock at a strike, early or late), certified by one SDP per slice
+    (:func:`lqrtree.sos.sos_jump_bound`)."""
+    from .sos import sos_jump_bound
+    G = len(A.t)
+    w = max(2, int(round(opt.impact_window * (G - 1))))
+    for k in range(G - 1 - w, G):
+        if rhoA[k] <= 0:
+            return False
+        if sos_jump_bound(sys, A.x0[k], A.S[k], float(rhoA[k]), B.x0[0], B.S[0], opt) > rhoB[0]:
+            return False
+    return True
+
+
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
                opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
-               piece_rho=None) -> np.ndarray:
+               piece_rho=None, sos_jump: bool = False) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
     found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
     the planner passes the build's verifier), passes the impact check into B's funnel.
-    ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized)."""
+    ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized).
+    ``sos_jump``: the SoS jump condition (:func:`sos_jump_ok`) first; the rollouts through the
+    real strike then guard what it does not cover (strikes later than the nominal's)."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
     if piece_rho is None:
@@ -293,6 +312,8 @@ def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray |
         except RuntimeError:             # e.g. an SoS program that certifies nothing at this c
             return None
         if not rA[0] > opt.rho_floor:
+            return None
+        if sos_jump and not sos_jump_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt):
             return None
         return rA if impact_window_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt, rng) else None
 

@@ -92,6 +92,15 @@ def test_evaluate_json_has_the_spec_keys(small_pendulum_tree):
     assert again["success_fraction"] == out["success_fraction"]        # seeded
 
 
+def test_evaluate_inside_draws_every_state_in_a_funnel(small_pendulum_tree):
+    _, _, d = small_pendulum_tree
+    res = run(["evaluate", d, "--samples", "30", "--seed", "1", "--inside", "--json", "--quiet"])
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["draw"] == "funnels" and out["in_funnel_fraction"] == 1.0 and out["in_funnel_samples"] == 30
+    assert out["in_funnel_success_fraction"] == out["success_fraction"]
+
+
 def test_simulate_and_plot_write_pictures(small_pendulum_tree, tmp_path):
     _, _, d = small_pendulum_tree
     png, gif = tmp_path / "sim.png", tmp_path / "sim.gif"

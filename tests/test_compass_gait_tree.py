@@ -123,15 +123,28 @@ def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker,
     back = lqrtree.load(str(path))
     np.testing.assert_array_equal(back.flat()["rho"], tree.flat()["rho"])
     # states drawn inside every funnel of the tree (random rows) walk 10 steps into the cycle
-    fl = tree.flat()
-    rng = np.random.default_rng(3)
-    rows = rng.choice(np.nonzero(fl["rho"] > 0)[0], 120)
-    X = np.stack([fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0] for r in rows])
-    X = X[walker.admissible(X)]
-    X = X[[tree.contains(x) for x in X]]
-    from lqrtree.evaluation import rollouts, goal_success
+    from lqrtree.evaluation import funnel_states, rollouts, goal_success
+    X = funnel_states(tree, np.random.default_rng(3), 100)
+    assert walker.admissible(X).all() and all(tree.contains(x) for x in X)
     ok = goal_success(tree, rollouts(tree, X))
-    assert len(X) >= 50 and ok.mean() >= 0.98
+    assert ok.mean() >= 0.98
+
+
+def test_a_foot_below_the_ground_is_in_no_funnel(small_tree, walker):
+    """The ellipsoids of a pre-impact piece reach across the guard; the states beyond it (swing
+    foot below the ground in front) cannot occur, and the tree claims none of them."""
+    tree, _ = small_tree
+    fl = tree.flat()
+    rng = np.random.default_rng(5)
+    pre = [i for i, p in enumerate(tree.pieces) if p.impact and p.node != 0]
+    assert pre
+    X = np.concatenate([fl["x0"][fl["offsets"][i + 1] - 2]
+                        + ellipsoid_samples(fl["S"][fl["offsets"][i + 1] - 2],
+                                            fl["rho"][fl["offsets"][i + 1] - 2], 200, rng) for i in pre])
+    beyond = ~walker.admissible(X)
+    assert beyond.sum() >= 20          # near the strike, a good share of each ellipsoid is past it
+    assert not any(tree.contains(x) for x in X[beyond])
+    assert all(len(tree.containing(x)) > 0 for x in X[beyond])   # the bare ellipsoids do hold them
 
 
 def test_single_state_controller_matches_the_batch_policy_on_a_walker(small_tree, walker):
@@ -197,3 +210,31 @@ def test_legs_passing_at_mid_stance_are_not_a_strike(walker):
     # a heel strike: swing foot in front before, behind after (the legs relabelled)
     pre = np.array([-0.176, 0.176, 3.6, 1.1])
     assert walker.impact_detected(pre, walker.reset(pre))
+
+
+def test_sos_jump_bound_holds_and_is_tight_through_the_strike(walker, goal):
+    """The SoS bound on the post-impact V over the guard states of the cycle's last pre-impact
+    slice: never below what the true reset gives on many such states, and close to their max."""
+    from lqrtree.funnel import boundary_points, unit_directions
+    from lqrtree.sos import sos_jump_bound
+    S, x0 = goal.core[0], goal.funnel.x0
+    opt = VerifierOptions()
+    rng = np.random.default_rng(0)
+    k = len(x0) - 1
+    a = walker.guard_gradient(x0[k])
+    assert abs(walker.guard(x0[k])) < 1e-9
+    Sinv_a = np.linalg.solve(S[k], a)
+    for c in (1e-3, 1e-2):
+        gam = sos_jump_bound(walker, x0[k], S[k], c, x0[0], S[0], opt)
+        Z = np.concatenate([boundary_points(S[k], c, unit_directions(4, 4000, rng)),
+                            ellipsoid_samples(S[k], c, 2000, rng)])
+        Z = Z - np.outer(Z @ a, Sinv_a) / (a @ Sinv_a)      # S-orthogonal projection onto the guard
+        X = x0[k] + Z
+        assert np.abs(walker.guard(X)).max() < 1e-12
+        assert np.einsum("bi,ij,bj->b", Z, S[k], Z).max() <= c * (1 + 1e-9)
+        d = walker.reset(X) - x0[0]
+        V = np.einsum("bi,ij,bj->b", d, S[0], d)
+        assert V.max() <= gam * (1 + 1e-6)
+        assert gam <= 1.05 * V.max()
+    # a slice that the guard does not cross: no state of it strikes there
+    assert sos_jump_bound(walker, x0[len(x0) // 2], S[len(x0) // 2], 1e-3, x0[0], S[0], opt) == 0.0
