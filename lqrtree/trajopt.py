@@ -52,6 +52,12 @@ class CollocationOptions:
     #: the funnel is verified (the interpolant's defects between knots, which the verifier sees as
     #: a drift of the nominal, are gone); the planner shrinks the end level by the end-point miss
     closed_loop_nominal: bool = False
+    #: an impact must be approached from the guard's positive side, the guard falling at least this
+    #: fast there [guard units / s]: the hybrid simulator (and a real foot) strikes only on a
+    #: downward crossing; without it 5 of 90 pre-impact pieces of a 96-node walker tree planned
+    #: their strike where the swing foot rose out of the ground, and states in their funnels
+    #: struck ~50 ms late and fell.  (The gait strikes at about -4.6; those pieces at +0.2..+1.5.)
+    strike_rate_min: float = 0.1
 
 
 @dataclass
@@ -191,10 +197,23 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         vars_ = np.concatenate([z[src_idx], z[dst_idx]])
         prog.AddConstraint(_autodiff(fun), np.zeros(n + 1), np.zeros(n + 1), vars_)
 
+    def strike_direction(src_idx, u_idx):
+        # d guard / dt = grad g . f(x-, u-) <= -strike_rate_min (the guard's curvature term is
+        # left out of the Jacobian: zero for guards linear in the state, as the walker's)
+        def fun(zv):
+            xm, um = zv[:n], zv[n:]
+            gg = sys.guard_gradient(xm)
+            A, B = sys.jacobians(xm, um)
+            return np.array([gg @ sys.f(xm, um)]), np.concatenate([gg @ A, gg @ B])[None]
+        prog.AddConstraint(_autodiff(fun), np.array([-np.inf]), np.array([-opt.strike_rate_min]),
+                           np.concatenate([z[src_idx], z[u_idx]]))
+
     for s in range(impacts):
         impact_constraint(lay.x_idx[s][-1], lay.x_idx[s + 1][0])
+        strike_direction(lay.x_idx[s][-1], lay.u_idx[s][-1])
     if periodic:
         impact_constraint(lay.x_idx[-1][-1], lay.x_idx[0][0])
+        strike_direction(lay.x_idx[-1][-1], lay.u_idx[-1][-1])
 
     # ---- boundary conditions, input and duration limits --------------------------------------
     if x_start is not None:
