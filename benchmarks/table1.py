@@ -115,16 +115,18 @@ if a.soundness:
         t = load(path)
         br = t.meta.get("build_report", {})
         trees.setdefault((t.system.name, br.get("verifier"), br.get("samples"), br.get("nodes")), (path, t))
+    drawn_now = {}
     for r in rows:
-        hit = trees.get((r["system"], r["verifier"], r.get("samples"), r.get("nodes")))
+        key = (r["system"], r["verifier"], r.get("samples"), r.get("nodes"))
+        hit = trees.get(key)
         if hit is None:
-            r["funnel_draw"] = {"not_run": "tree not kept"}
+            drawn_now[key] = {"not_run": "tree not kept"}
             continue
         e = evaluate(hit[1], 1000, 0, inside=True)
-        r["funnel_draw"] = {"samples": e["samples"], "success_fraction": e["success_fraction"],
-                            "root_only_success_fraction": e["root_only_success_fraction"],
-                            "tree": hit[0], "commit": git_rev()}
-        print(r["system"], r["verifier"], r["funnel_draw"], flush=True)
+        drawn_now[key] = {"samples": e["samples"], "success_fraction": e["success_fraction"],
+                          "root_only_success_fraction": e["root_only_success_fraction"],
+                          "tree": hit[0], "commit": git_rev()}
+        print(r["system"], r["verifier"], drawn_now[key], flush=True)
 
 name = "table1_quick" if a.quick else "table1"
 # cells run by separate processes side by side merge one at a time
@@ -138,6 +140,14 @@ if a.merge and not a.quick and os.path.exists(os.path.join(RESULTS, "table1.json
     order = [(sy, v) for sy in ("pendulum", "cart-pole", "compass-gait") for v in ("sos", "simulation", "sampling")]
     rows = sorted([r for r in old if (r["system"], r["verifier"]) not in done] + rows,
                   key=lambda r: order.index((r["system"], r["verifier"])) if (r["system"], r["verifier"]) in order else 99)
+if a.soundness:
+    # cells may have been rebuilt beside this run: attach the draws to the table as it is now
+    with open(os.path.join(RESULTS, "table1.json")) as fh:
+        rows = json.load(fh)
+    for r in rows:
+        fd = drawn_now.get((r["system"], r["verifier"], r.get("samples"), r.get("nodes")))
+        if fd is not None and ("success_fraction" in fd or "funnel_draw" not in r):
+            r["funnel_draw"] = fd
 write_json(f"{name}.json", rows if not a.quick else {"rows": rows, "machine": machine(), "commit": git_rev()})
 fmt = lambda v, f="{:.3f}": "—" if v is None else (f.format(v) if isinstance(v, float) else str(v))  # noqa: E731
 lines = [f"# Table I ({'quick check, MAXITER 40' if a.quick else 'MAXITER 500'}; seed {a.seed})", "",

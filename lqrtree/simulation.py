@@ -3,8 +3,9 @@
 Integration is classical RK4 at the controller's sample time with the input held over the step
 (how a digital controller runs).  Noise (SPEC §6) is white Gaussian on the velocity coordinates'
 derivative, added by Euler–Maruyama: v += sigma * sqrt(dt) * N(0, 1) after each step.  For hybrid
-systems each step is checked for a guard crossing, the crossing time is found by bisection on the
-step length (to 1e-10 of the step), the reset applied and the rest of the step integrated.
+systems each step is checked for a guard crossing, the crossing time is found on the step length by a
+bracketed Illinois search (to 1e-11 of the step), the reset applied and the rest of the step
+integrated.
 """
 from __future__ import annotations
 
@@ -34,6 +35,38 @@ def _rk4(sys: System, x: np.ndarray, u: np.ndarray, h) -> np.ndarray:
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def _crossing(sys: System, xa: np.ndarray, ua: np.ndarray, glo: np.ndarray, ghi: np.ndarray,
+              dt: float, tol: float = 1e-11, max_iter: int = 60) -> np.ndarray:
+    """Fraction s of the step at which the guard along the RK4 step from xa first reaches zero:
+    a bracketed Illinois (modified regula falsi) search, kept on the far side of the guard
+    (g(s) <= 0) as the state the reset is applied to, to |s - root| < tol.  The guard is smooth
+    over a step, so 5-8 evaluations do what bisection took 34 for (each an RK4 step)."""
+    lo, hi = np.zeros(len(xa)), np.ones(len(xa))
+    glo, ghi = glo.astype(float).copy(), ghi.astype(float).copy()
+    side = np.zeros(len(xa), dtype=int)           # which end moved last (Illinois)
+    live = np.ones(len(xa), dtype=bool)
+    for _ in range(max_iter):
+        i = np.nonzero(live)[0]
+        if len(i) == 0:
+            break
+        denom = glo[i] - ghi[i]
+        s = np.where(denom > 0, (lo[i] * -ghi[i] + hi[i] * glo[i]) / np.where(denom > 0, denom, 1.0),
+                     0.5 * (lo[i] + hi[i]))
+        s = np.clip(s, lo[i], hi[i])
+        gs = sys.guard(_rk4(sys, xa[i], ua[i], s * dt))
+        below = gs <= 0
+        # below: s becomes the far end; the near end's g is halved if it stayed twice (Illinois)
+        stay_lo = below & (side[i] == 1)
+        stay_hi = ~below & (side[i] == -1)
+        glo[i] = np.where(below, np.where(stay_lo, 0.5 * glo[i], glo[i]), gs)
+        ghi[i] = np.where(below, gs, np.where(stay_hi, 0.5 * ghi[i], ghi[i]))
+        lo[i] = np.where(below, lo[i], s)
+        hi[i] = np.where(below, s, hi[i])
+        side[i] = np.where(below, 1, -1)
+        live[i] = (hi[i] - lo[i] > tol) & (np.abs(gs) > 0)
+    return hi
+
+
 def _step_hybrid(sys: System, x: np.ndarray, u: np.ndarray, dt: float):
     """One step with impact handling; returns (x_next, impacted mask, crossing fraction)."""
     xn = _rk4(sys, x, u, dt)
@@ -43,14 +76,8 @@ def _step_hybrid(sys: System, x: np.ndarray, u: np.ndarray, dt: float):
     if not hit.any():
         return xn, hit, frac
     idx = np.nonzero(hit)[0]
-    lo, hi = np.zeros(len(idx)), np.ones(len(idx))
+    hi = _crossing(sys, x[idx], u[idx], g0[idx], g1[idx], dt)
     xa, ua = x[idx], u[idx]
-    for _ in range(34):  # 2^-34 of a step: < 1e-10 * dt
-        mid = 0.5 * (lo + hi)
-        gm = sys.guard(_rk4(sys, xa, ua, mid * dt))
-        below = gm <= 0
-        hi = np.where(below, mid, hi)
-        lo = np.where(below, lo, mid)
     xc = _rk4(sys, xa, ua, hi * dt)
     real = sys.guard_active(xc)
     xplus = sys.reset(xc)
