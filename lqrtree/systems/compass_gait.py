@@ -174,8 +174,25 @@ class CompassGait(System):
         return SimpleNamespace(**{k: v for k, v in locals().items() if k != "self"})
 
     def f(self, x, u):
-        t = self._terms(x, u)
-        return np.stack(np.broadcast_arrays(t.v1, t.v2, t.acc1, t.acc2), axis=-1)
+        # the same terms as _terms, without its namespace: f is the innermost call of every
+        # rollout and verifier (measured: 47 -> 29 us for one state, 65 -> 47 us for 256)
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        m, mh, a, b, l, g = self.mass_leg, self.mass_hip, self.a, self.b, self.l, self.gravity
+        q1, q2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        s, c = np.sin(q2 - q1), np.cos(q2 - q1)
+        I1, I2, K = m * b * b, mh * l * l + m * (l * l + a * a), mh * l + m * (a + l)
+        mlb = m * l * b
+        M12 = -mlb * c
+        D = I1 * I2 - M12 * M12
+        r1 = u[..., 0] - mlb * v2 * v2 * s - m * b * g * np.sin(q1)
+        r2 = -u[..., 0] + mlb * v1 * v1 * s + K * g * np.sin(q2)
+        out = np.empty(np.broadcast_shapes(x.shape[:-1], u.shape[:-1]) + (4,))
+        out[..., 0] = v1
+        out[..., 1] = v2
+        out[..., 2] = (I2 * r1 - M12 * r2) / D
+        out[..., 3] = (-M12 * r1 + I1 * r2) / D
+        return out
 
     def jacobians(self, x, u):
         # d(M^-1 r) = M^-1 (dr - dM M^-1 r): differentiate r and M, reuse the accelerations.
