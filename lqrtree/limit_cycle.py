@@ -271,6 +271,58 @@ def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
     raise RuntimeError(f"the cycle's funnel fails its return-map check at every level down to {levels[-1]:g}")
 
 
+def return_map(sys: System, sol: GridSolution, X: np.ndarray, rtol: float = 1e-11) -> np.ndarray:
+    """The cycle's return map for the continuous closed loop: from post-impact states X (the clock
+    at 0) under the TVLQR about the Hermite nominal (extended along its end velocity, as the
+    policy does for a late strike) to the next heel strike, through the reset."""
+    from scipy.integrate import solve_ivp
+    from scipy.interpolate import CubicHermiteSpline
+    t = sol.t - sol.t[0]
+    T = t[-1]
+    nominal = CubicHermiteSpline(t, sol.x0, sol.xd0, axis=0)
+    Kf = sol.K.reshape(len(t), -1)
+
+    def rhs(tau, x):
+        if tau <= T:
+            x0, u0 = nominal(tau), np.array([np.interp(tau, t, sol.u0[:, i]) for i in range(sys.m)])
+            K = np.array([np.interp(tau, t, Kf[:, i]) for i in range(Kf.shape[1])]).reshape(sys.m, sys.n)
+        else:
+            x0, u0, K = sol.x0[-1] + (tau - T) * sol.xd0[-1], sol.u0[-1], sol.K[-1]
+        u = sys.saturate(u0 - K @ (x - x0))
+        return sys.f(x, u)
+
+    def strike(tau, x):
+        return sys.guard(x) if (tau > 0.5 * T and sys.guard_active(x)) else 1.0
+    strike.terminal, strike.direction = True, -1
+    out = np.empty_like(np.atleast_2d(X), dtype=float)
+    for i, x in enumerate(np.atleast_2d(X)):
+        r = solve_ivp(rhs, (0.0, 1.5 * T), x, events=strike, rtol=rtol, atol=rtol, method="DOP853")
+        if not r.t_events[0].size:
+            raise RuntimeError("no heel strike within 1.5 periods of the return map's start")
+        out[i] = sys.reset(r.y_events[0][0])
+    return out
+
+
+def return_map_taylor(sys: System, sol: GridSolution, eps: float = 1e-4):
+    """(P(x0+), J, H): the return map (:func:`return_map`) at the cycle's post-impact state, its
+    Jacobian and second derivatives, by central differences (one batch of 1 + 2n + 4 n^2 runs)."""
+    n = sys.n
+    x = sol.x0[0]
+    E = eps * np.eye(n)
+    pts = [x] + [x + s * E[j] for j in range(n) for s in (1, -1)]
+    pts += [x + a * E[j] + b * E[k] for j in range(n) for k in range(n) for a in (1, -1) for b in (1, -1)]
+    Y = return_map(sys, sol, np.array(pts))
+    P0 = Y[0]
+    J = np.stack([(Y[1 + 2 * j] - Y[2 + 2 * j]) / (2 * eps) for j in range(n)], axis=1)
+    H = np.empty((n, n, n))
+    base = 1 + 2 * n
+    for j in range(n):
+        for k in range(n):
+            q = Y[base + 4 * (j * n + k): base + 4 * (j * n + k) + 4]      # (+,+), (+,-), (-,+), (-,-)
+            H[:, j, k] = (q[0] - q[1] - q[2] + q[3]) / (4 * eps * eps)
+    return P0, J, 0.5 * (H + np.swapaxes(H, 1, 2))
+
+
 def basin_shape(sys: System, sol: GridSolution) -> GridSolution:
     """The basin's quadratic form: the same at every phase, each coordinate scaled by the
     sampling region's margin around the gait (``sys.REGION_MARGIN``), so that level c holds the
@@ -403,16 +455,59 @@ class GoalCycle:
         return cycle_tree(self.system, self.funnel, self.rho, {"goal": self.info}, core=self.core)
 
 
-def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0) -> GoalCycle:
+def sos_return_map_level(sys: System, sol: GridSolution, S0: np.ndarray, c_max: float, opts,
+                         steps: int = 8) -> tuple[float, dict]:
+    """The largest level c <= c_max at which sums of squares certify that the cycle's return map
+    (:func:`return_map_taylor`: flow, strike and reset, its degree-2 Taylor polynomial) maps the
+    post-impact slice {V_0 <= c} on the guard into itself (:func:`lqrtree.sos.sos_jump_bound`),
+    by bisection in log c; 0 when not even c_max / 1000 is certified."""
+    from .sos import sos_jump_bound
+    taylor = return_map_taylor(sys, sol)
+    x = sol.x0[0]
+
+    def ratio(c):
+        return sos_jump_bound(sys, x, S0, c, x, S0, opts, taylor=taylor) / c
+
+    tried = [(c_max, ratio(c_max))]
+    if tried[-1][1] > 1:
+        lo, hi = np.log(c_max * 1e-3), np.log(c_max)
+        if ratio(np.exp(lo)) > 1:
+            lo = -np.inf
+        else:
+            for _ in range(steps):
+                mid = 0.5 * (lo + hi)
+                tried.append((float(np.exp(mid)), ratio(np.exp(mid))))
+                lo, hi = (mid, hi) if tried[-1][1] <= 1 else (lo, mid)
+        c = float(np.exp(lo))
+    else:
+        c = float(c_max)
+    return c, {"level": c, "verifier": "sos (return map)", "floquet_moduli":
+               np.sort(np.abs(np.linalg.eigvals(taylor[1])))[::-1].tolist(),
+               "gamma_over_c": [{"level": float(a), "ratio": float(b)} for a, b in tried],
+               "method": "the post-impact slice on the guard through the degree-2 Taylor polynomial "
+                         "of the continuous closed loop's return map, one SDP per level"}
+
+
+def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0,
+               verifier: str | None = None) -> GoalCycle:
     """Everything the tree needs of its goal: the gait, its controller (Alg. 1), its certified
-    core (:func:`cycle_funnel`) and its basin (:func:`cycle_basin`)."""
+    core (:func:`cycle_funnel`; with ``verifier="sos"`` also :func:`sos_return_map_level`, the
+    core's level the smaller of the two) and its basin (:func:`cycle_basin`)."""
     from .verification import VerifierOptions
     gait = gait or GaitOptions()
+    vo = verifier_options or VerifierOptions()
     cycle = find_limit_cycle(sys, gait, seed=seed)
     sol, info = periodic_tvlqr(sys, cycle, gait)
     shaped = cycle_shape(sys, sol, jump="resync")
     rng = np.random.default_rng([seed, 17])
-    rho_core, finfo = cycle_funnel(sys, shaped, verifier_options or VerifierOptions(), rng)
+    rho_core, finfo = cycle_funnel(sys, shaped, vo, rng)
+    if verifier == "sos":
+        c_sos, sinfo = sos_return_map_level(sys, sol, shaped.S[0], float(rho_core[0]), vo)
+        if not c_sos > 0:
+            raise RuntimeError("SoS certifies no level of the cycle's return map")
+        finfo = dict(finfo, level=c_sos, sos=sinfo,
+                     verifier="return-map sampling and sos (return map)")
+        rho_core = np.full(len(rho_core), c_sos)
     core = (shaped.S, float(rho_core[0]))
     basin = basin_shape(sys, sol)
     rho, binfo = cycle_basin(sys, basin, core, rng)

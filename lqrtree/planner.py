@@ -113,10 +113,11 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
     """A tree holding only the goal: the LQR at the fixed point and its region of attraction."""
     if sys.x_goal is None:
         # a limit cycle: one piece that hands over to itself through the impact; its core is
-        # certified on the return map and its basin by rollouts into the core
-        # (lqrtree.limit_cycle), whatever the branches' verifier
+        # certified on the return map (by rollouts; with the sos verifier also by SoS on the
+        # return map's Taylor model) and its basin by rollouts into the core (lqrtree.limit_cycle)
         from .limit_cycle import goal_cycle
-        return goal_cycle(sys, verifier_options=opts.verifier_options, seed=int(rng.integers(2**31))).tree()
+        return goal_cycle(sys, verifier_options=opts.verifier_options, seed=int(rng.integers(2**31)),
+                          verifier=opts.verifier).tree()
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
     vo = opts.verifier_options

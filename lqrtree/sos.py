@@ -867,10 +867,12 @@ def _reset_taylor(sys: System, x: np.ndarray, eps: float = 1e-5) -> tuple[np.nda
 
 
 def sos_jump_bound(sys: System, x_minus: np.ndarray, S_minus: np.ndarray, rho_minus: float,
-                   x_plus: np.ndarray, S_plus: np.ndarray, opt) -> float:
+                   x_plus: np.ndarray, S_plus: np.ndarray, opt, taylor=None) -> float:
     """Certified upper bound on V+ = (Delta(x) - x_plus)' S_plus (Delta(x) - x_plus) over the states
     x on the guard with (x - x_minus)' S_minus (x - x_minus) <= rho_minus.
 
+    ``taylor`` = (Delta(x_minus), J, H) replaces the reset map by another map's degree-2 Taylor
+    polynomial (a cycle's return map: :func:`lqrtree.limit_cycle.return_map_taylor`).
     The reset map is its degree-2 Taylor polynomial about x_minus and the guard its linearisation
     (exact for the compass gait's guard, which is linear in the angles).  One SDP in v, with
     x = x_minus + sqrt(rho_minus) L^-T v (the slice is the unit ball v'v <= 1):
@@ -886,7 +888,7 @@ def sos_jump_bound(sys: System, x_minus: np.ndarray, S_minus: np.ndarray, rho_mi
     na = float(np.linalg.norm(a))
     if na == 0 or abs(gx) > na:                           # the hyperplane misses the unit ball
         return 0.0
-    d0, J, H = _reset_taylor(sys, x_minus)
+    d0, J, H = _reset_taylor(sys, x_minus) if taylor is None else (np.asarray(t, float) for t in taylor)
     e0 = d0 - np.asarray(x_plus, float)
     JT = J @ T
     HT = np.einsum("ijk,ja,kb->iab", H, T, T)

@@ -242,3 +242,24 @@ def test_sos_jump_bound_holds_and_is_tight_through_the_strike(walker, goal):
         assert gam <= 1.05 * V.max()
     # a slice that the guard does not cross: no state of it strikes there
     assert sos_jump_bound(walker, x0[len(x0) // 2], S[len(x0) // 2], 1e-3, x0[0], S[0], opt) == 0.0
+
+
+def test_sos_certifies_the_cycles_return_map_at_the_core_level(walker, goal):
+    """The core's post-impact slice on the guard, through one step of the continuous closed loop
+    and the strike: the SoS bound on V over its image is below the core's level, and the true
+    return map from states on the slice's boundary stays below the bound."""
+    from lqrtree.funnel import boundary_points, unit_directions
+    from lqrtree.limit_cycle import return_map, return_map_taylor
+    from lqrtree.sos import sos_jump_bound
+    sol, (S, c) = goal.funnel, goal.core
+    x0 = sol.x0[0]
+    P0, J, H = return_map_taylor(walker, sol)
+    assert np.abs(P0 - x0).max() < 1e-5                      # the gait is the map's fixed point
+    assert np.abs(np.linalg.eigvals(J)).max() < 0.7           # and it attracts
+    gam = sos_jump_bound(walker, x0, S[0], c, x0, S[0], VerifierOptions(), taylor=(P0, J, H))
+    assert gam < c
+    a = walker.guard_gradient(x0)
+    Z = boundary_points(S[0], c, unit_directions(4, 12, np.random.default_rng(2)))
+    Z = Z - np.outer(Z @ a, np.linalg.solve(S[0], a)) / (a @ np.linalg.solve(S[0], a))
+    d = return_map(walker, sol, x0 + Z) - x0
+    assert np.einsum("bi,ij,bj->b", d, S[0], d).max() <= gam
