@@ -11,7 +11,7 @@ A cell that cannot run yet is written with its reason instead of numbers.
 --import FILE... takes cells from benchmarks/acceptance.py results (the same build and
 evaluation); with --merge, cells run or imported now replace their old rows.
 --soundness runs nothing new: for every row whose tree is still on disk (out/table1/, out/bench/;
-recognised by its build report's samples and nodes) it draws 1000 states inside the tree's funnels
+recognised by its build report's samples and nodes) it draws 1000 states inside the tree's funnels that the tree claims
 (`lqrtree evaluate --inside`, seed 0) and adds their success rate: a region draw leaves a walker's
 tree with a handful of in-funnel states, too few to say anything.
 """
@@ -123,7 +123,7 @@ if a.soundness:
             drawn_now[key] = {"not_run": "tree not kept"}
             continue
         e = evaluate(hit[1], 1000, 0, inside=True)
-        drawn_now[key] = {"samples": e["samples"], "success_fraction": e["success_fraction"],
+        drawn_now[key] = {"samples": e["samples"], "success_fraction": e["in_funnel_success_fraction"],
                           "root_only_success_fraction": e["root_only_success_fraction"],
                           "tree": hit[0], "commit": git_rev()}
         print(r["system"], r["verifier"], drawn_now[key], flush=True)

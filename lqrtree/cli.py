@@ -127,6 +127,9 @@ def _parser() -> argparse.ArgumentParser:
     lc = sub.add_parser("limit-cycle", help="find a walker's limit cycle, its periodic Riccati and funnel")
     lc.add_argument("--out", required=True, metavar="DIR")
     lc.add_argument("--system", default="compass-gait", choices=["compass-gait"])
+    lc.add_argument("--verifier", choices=["sampling", "sos"], default="sampling",
+                    help="sos: also certify the core on the return map's Taylor model by SoS "
+                         "(about 40 s more; default: sampling, the rollouts' certificate alone)")
     lc.add_argument("--step-length", type=_positive_float("--step-length"), default=None, metavar="M",
                     help="toe-to-toe step length [m] (default 0.35)")
     lc.add_argument("--speed", type=_positive_float("--speed"), default=None, metavar="M_S",
@@ -273,7 +276,7 @@ def cmd_limit_cycle(a) -> int:
     except OSError as exc:
         raise UserError(f"cannot create --out directory {a.out!r}: {exc.strerror}") from None
     try:
-        goal = goal_cycle(sys_, opts, VerifierOptions(), seed=a.seed)
+        goal = goal_cycle(sys_, opts, VerifierOptions(), seed=a.seed, verifier=a.verifier)
     except RuntimeError as exc:
         raise UserError(f"{exc} (try another --step-length or --speed)") from None
     cycle, sol, rho, info = goal.cycle, goal.funnel, goal.rho, goal.info

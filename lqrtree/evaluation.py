@@ -7,7 +7,8 @@ success rate over the states that the tree claims (tree.contains), the soundness
 certificates; ``root_only_success_fraction`` runs the goal controller alone from the same states.
 
 With ``inside=True`` the states are drawn inside the funnels instead (a funnel slice chosen
-uniformly over the tree's knots, then uniformly in its ellipsoid): a region draw puts few states
+uniformly over the tree's knots, then uniformly in its ellipsoid, kept where the tree claims
+the state, see :func:`funnel_states`): a region draw puts few states
 in thin funnels (a walker's tree holds well under 1 % of its region), too few to measure
 soundness, which this draw measures on as many states as asked for.
 """
@@ -70,20 +71,25 @@ def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: floa
 
 
 def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
-    """k admissible states drawn inside the tree's funnels: a knot uniformly among those with a
-    funnel (goal included), then a point uniformly in that knot's ellipsoid; draws that cannot
-    physically occur (a walker's foot below the ground: the ellipsoids of a pre-impact piece
-    reach across the guard) are drawn again."""
+    """k states drawn inside the tree's funnels: a knot uniformly among those with a funnel (goal
+    included), then a point uniformly in that knot's ellipsoid, kept if the tree claims it
+    (``tree.contains``): draws that cannot physically occur (a walker's foot below the ground:
+    the ellipsoids of a pre-impact piece reach across the guard) and, on falsified trees, draws
+    outside the sampling region (where their funnels were never tested) are drawn again."""
     fl = tree.flat()
     rows = np.nonzero(fl["rho"] > 0)[0]
     if len(rows) == 0:
         raise ValueError("the tree has no funnel to draw states from")
-    out = np.empty((0, fl["x0"].shape[1]))
+    out, tries = [], 0
     while len(out) < k:
-        pick = rows[rng.integers(len(rows), size=k - len(out))]
-        X = np.stack([fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0] for r in pick])
-        out = np.concatenate([out, X[tree.system.admissible(X)]])
-    return out
+        tries += k
+        if tries > 1000 * k:
+            raise ValueError("the tree claims almost none of its funnels' states")
+        for r in rows[rng.integers(len(rows), size=k - len(out))]:
+            x = fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0]
+            if tree.contains(x):
+                out.append(x)
+    return np.array(out)
 
 
 def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int = 250,
