@@ -385,8 +385,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     rng = np.random.default_rng(opts.seed)
     tv = time.perf_counter()
     if goal is not None:
-        tree = Tree(sys, [Piece(p.sol, p.rho.copy(), 0, p.next_piece, p.next_index, p.impact, p.stationary)
-                          for p in goal.pieces], dict(goal.meta), goal.core)
+        tree = goal.copy()
     else:
         tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
     rep.time_breakdown_s["verify"] += time.perf_counter() - tv

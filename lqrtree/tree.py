@@ -15,7 +15,7 @@ import json
 import os
 import tempfile
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -57,6 +57,12 @@ class Tree:
         self._flat = None
 
     # ---- construction ------------------------------------------------------------------
+    def copy(self) -> "Tree":
+        """A tree to grow or falsify on its own: fresh funnel levels and metadata; the nominals and
+        gains (never changed once made) are shared."""
+        return Tree(self.system, [replace(p, rho=p.rho.copy()) for p in self.pieces], dict(self.meta),
+                    self.core)
+
     @property
     def n_nodes(self) -> int:
         return 1 + max((p.node for p in self.pieces), default=0)
