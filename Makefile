@@ -4,9 +4,10 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 # the main job is the walker's tree; its build does not converge within 10 minutes on a 2-core
-# machine yet, so the demo caps it there (the tree so far is saved; report.json says converged: false)
+# machine, so the demo caps it there (the tree so far is saved; report.json says converged: false)
+# and runs two worker processes (the machine has two cores)
 SYSTEM ?= compass-gait
-BUILD_ARGS ?= --time-limit 600
+BUILD_ARGS ?= --time-limit 600 --workers 2
 
 .PHONY: setup demo test clean
 
