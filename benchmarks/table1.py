@@ -13,7 +13,8 @@ evaluation); with --merge, cells run or imported now replace their old rows.
 --soundness runs nothing new: for every row whose tree is still on disk (out/table1/, out/bench/;
 recognised by its build report's samples and nodes) it draws 1000 states inside the tree's funnels that the tree claims
 (`lqrtree evaluate --inside`, seed 0) and adds their success rate: a region draw leaves a walker's
-tree with a handful of in-funnel states, too few to say anything.
+tree with a handful of in-funnel states, too few to say anything.  With --systems / --verifiers
+only those cells are drawn for; the others keep what they have.
 """
 import argparse
 import fcntl
@@ -117,6 +118,8 @@ if a.soundness:
         trees.setdefault((t.system.name, br.get("verifier"), br.get("samples"), br.get("nodes")), (path, t))
     drawn_now = {}
     for r in rows:
+        if r["system"] not in a.systems.split(",") or r["verifier"] not in a.verifiers.split(","):
+            continue                     # --systems / --verifiers pick the cells to draw for
         key = (r["system"], r["verifier"], r.get("samples"), r.get("nodes"))
         hit = trees.get(key)
         if hit is None:
