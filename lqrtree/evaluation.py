@@ -100,8 +100,12 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     # a stream of its own: with default_rng(seed) a build and an evaluation of the same seed
     # would draw the same states, and the evaluation would test the build's own samples
     rng = np.random.default_rng([seed, 0xE7A1])
-    X0 = funnel_states(tree, rng, samples) if inside else sys.sample_states(sys.eval_region, rng, samples)
-    held = np.array([tree.contains(x) for x in X0], dtype=bool)
+    if inside:
+        X0 = funnel_states(tree, rng, samples)
+        held = np.ones(samples, dtype=bool)          # funnel_states keeps only claimed states
+    else:
+        X0 = sys.sample_states(sys.eval_region, rng, samples)
+        held = np.array([tree.contains(x) for x in X0], dtype=bool)
     ok = np.zeros(samples, dtype=bool)
     ok_root = np.zeros(samples, dtype=bool)
     from .progress import counter

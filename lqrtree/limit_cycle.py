@@ -276,16 +276,16 @@ def return_map(sys: System, sol: GridSolution, X: np.ndarray, rtol: float = 1e-1
     at 0) under the TVLQR about the Hermite nominal (extended along its end velocity, as the
     policy does for a late strike) to the next heel strike, through the reset."""
     from scipy.integrate import solve_ivp
-    from scipy.interpolate import CubicHermiteSpline
+    from scipy.interpolate import CubicHermiteSpline, interp1d
     t = sol.t - sol.t[0]
     T = t[-1]
     nominal = CubicHermiteSpline(t, sol.x0, sol.xd0, axis=0)
-    Kf = sol.K.reshape(len(t), -1)
+    u0_at = interp1d(t, sol.u0, axis=0)          # piecewise linear, as the policy's inputs and gains
+    K_at = interp1d(t, sol.K, axis=0)
 
     def rhs(tau, x):
         if tau <= T:
-            x0, u0 = nominal(tau), np.array([np.interp(tau, t, sol.u0[:, i]) for i in range(sys.m)])
-            K = np.array([np.interp(tau, t, Kf[:, i]) for i in range(Kf.shape[1])]).reshape(sys.m, sys.n)
+            x0, u0, K = nominal(tau), u0_at(tau), K_at(tau)
         else:
             x0, u0, K = sol.x0[-1] + (tau - T) * sol.xd0[-1], sol.u0[-1], sol.K[-1]
         u = sys.saturate(u0 - K @ (x - x0))
@@ -501,14 +501,13 @@ def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=No
     shaped = cycle_shape(sys, sol, jump="resync")
     rng = np.random.default_rng([seed, 17])
     rho_core, finfo = cycle_funnel(sys, shaped, vo, rng)
+    level = float(rho_core[0])
     if verifier == "sos":
-        c_sos, sinfo = sos_return_map_level(sys, sol, shaped.S[0], float(rho_core[0]), vo)
-        if not c_sos > 0:
+        level, sinfo = sos_return_map_level(sys, sol, shaped.S[0], level, vo)
+        if not level > 0:
             raise RuntimeError("SoS certifies no level of the cycle's return map")
-        finfo = dict(finfo, level=c_sos, sos=sinfo,
-                     verifier="return-map sampling and sos (return map)")
-        rho_core = np.full(len(rho_core), c_sos)
-    core = (shaped.S, float(rho_core[0]))
+        finfo = dict(finfo, level=level, sos=sinfo, verifier="return-map sampling and sos (return map)")
+    core = (shaped.S, level)
     basin = basin_shape(sys, sol)
     rho, binfo = cycle_basin(sys, basin, core, rng)
     return GoalCycle(sys, cycle, basin, rho, core, {"riccati": info, "funnel": finfo, "basin": binfo,

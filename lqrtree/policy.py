@@ -374,8 +374,8 @@ class TreeController:
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if (self._b.relookup and not b.stay[self._p] and d @ fl["S"][i0] @ d > (1.0 + self._b.relookup_margin) * rho
-                and t - self._last_lookup >= self._b.relookup_period_s):
+        if (b.relookup and not b.stay[self._p] and d @ fl["S"][i0] @ d > (1.0 + b.relookup_margin) * rho
+                and t - self._last_lookup >= b.relookup_period_s):
             self._last_lookup = t
             # pushed out of the funnel being tracked: take another one if it holds the state
             r = int(self._b.lookup(x[None])[0])

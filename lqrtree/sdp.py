@@ -118,6 +118,15 @@ def _gram_times_fixed(g: np.ndarray, gD: int, nv: int, dmin: int, dmax: int, D: 
     return M
 
 
+def _squared_norm(n: int, D: int) -> np.ndarray:
+    """Coefficients of w'w (over the monomials of degree <= D)."""
+    sp = _space(n, D)
+    c = np.zeros(len(sp))
+    for i in range(n):
+        c[sp[tuple(2 if j == i else 0 for j in range(n))]] = 1.0
+    return c
+
+
 def _linear_poly(c0: float, a: np.ndarray, D: int) -> np.ndarray:
     """Coefficients of c0 + a'w."""
     n = len(a)

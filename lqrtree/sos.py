@@ -72,7 +72,7 @@ import numpy as np
 
 from .control import GridSolution
 from .sdp import (SosFailure, _Sdp, _chain_cached, _exponents, _gram_map, _gram_times_fixed,
-                  _linear_poly, _space, _tensor_coeffs, _times_fixed)
+                  _linear_poly, _space, _squared_norm, _tensor_coeffs, _times_fixed)
 from .systems.base import System
 
 __all__ = ["SosFailure", "sos_rho", "sos_goal_rho", "sos_jump_bound", "taylor_closed_loop"]
@@ -278,10 +278,7 @@ def _goal_program(n, regions, d, lam_deg, D, chain):
     regions: list of (vdot coefficient vector (degree <= D), [g coefficient vectors], has_origin)."""
     sp = _space(n, D)
     # (w'w)^d (w'w - 1): coefficients of (w'w)^(d+1) and (w'w)^d
-    ww = np.zeros(len(sp))
-    for i in range(n):
-        e = [0] * n; e[i] = 2
-        ww[sp[tuple(e)]] = 1.0
+    ww = _squared_norm(n, D)
     def power(p, k):
         out = np.zeros(len(sp)); out[0] = 1.0
         for _ in range(k):
@@ -408,11 +405,8 @@ class _FunnelProgram:
         n, D = self.n, self.D
         self.Gm, self.s = _gram_map(n, 0, D // 2, D)
         self.sdeg = (D - 2) // 2
-        sp = _space(n, D)
-        sph = np.zeros(len(sp)); sph[0] = -1.0          # w'w - 1
-        for i in range(n):
-            e = [0] * n; e[i] = 2
-            sph[sp[tuple(e)]] = 1.0
+        sph = _squared_norm(n, D)                        # w'w - 1
+        sph[0] = -1.0
         self.Mlam = _times_fixed(sph, 2, n, 0, self.lam_deg, D)
         self.nlam = len(_exponents(n, 0, self.lam_deg))
         self.degs = np.arange(1, vdeg + 1)
@@ -687,12 +681,8 @@ def sos_jump_bound(sys: System, x_minus: np.ndarray, S_minus: np.ndarray, rho_mi
     p = np.zeros(len(_space(n, D)))        # V+(v) = e(v)' S_plus e(v), degree 4
     for i in range(n):
         p += _times_fixed(E[i], 2, n, 0, 2, D) @ P[i]
-    sp = _space(n, D)
-    one = np.zeros(len(sp)); one[0] = 1.0
-    ball = one.copy()                                    # 1 - v'v
-    for i in range(n):
-        e = [0] * n; e[i] = 2
-        ball[sp[tuple(e)]] = -1.0
+    one = np.zeros(len(_space(n, D))); one[0] = 1.0
+    ball = one - _squared_norm(n, D)                     # 1 - v'v
     g = _linear_poly(gx / na, a / na, D)
     sdp = _Sdp()
     gam = sdp.free(1)

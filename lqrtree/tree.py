@@ -186,11 +186,10 @@ class Tree:
         arrays["piece_table"] = np.array(
             [[p.node, p.next_piece, p.next_index, int(p.impact), int(p.stationary)] for p in self.pieces],
             dtype=np.int64).reshape(-1, 5)
-        if self.core is not None:
-            arrays["goal_core_S"] = np.asarray(self.core[0], float)
         meta = dict(self.meta, format=FORMAT, format_version=FORMAT_VERSION, version=__version__,
                     system=self.system.name)
         if self.core is not None:
+            arrays["goal_core_S"] = np.asarray(self.core[0], float)
             meta["goal_core_level"] = float(self.core[1])
         arrays["metadata"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         d = os.path.dirname(os.path.abspath(path))
