@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
-from .systems.base import System
-from .trajectory import Segment, Trajectory
+from ..systems.base import System
+from ..trajectory import Segment, Trajectory
 
 
 def lqr(sys: System, x0: np.ndarray, u0: np.ndarray, Q=None, R=None):

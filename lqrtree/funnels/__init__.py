@@ -1,0 +1,1 @@
+"""Funnels and their certificates.  :mod:`.transverse`: the gait's phase-indexed funnel."""

@@ -1,0 +1,153 @@
+"""Transverse coordinates around the walker's gait, the periodic transverse Riccati, and its
+certified phase-indexed funnel."""
+import numpy as np
+import pytest
+
+from lqrtree.control.transverse import (closed_loop_cycle, frame_for_cycle, periodic_transverse_lqr,
+                                        transverse_law)
+from lqrtree.funnels.transverse import gait_funnel, level_ok
+from lqrtree.funnel import ellipsoid_samples, unit_directions
+from lqrtree.limit_cycle import GaitOptions, find_limit_cycle, periodic_tvlqr
+from lqrtree.simulation import simulate
+from lqrtree.systems import get_system
+
+
+@pytest.fixture(scope="module")
+def gait():
+    sys_ = get_system("compass-gait")
+    cyc = find_limit_cycle(sys_, GaitOptions())
+    sol, _ = periodic_tvlqr(sys_, cyc)
+    fr = frame_for_cycle(sys_, sol)
+    return sys_, sol, fr, periodic_transverse_lqr(sys_, fr)
+
+
+@pytest.fixture(scope="module")
+def funnel(gait):
+    sys_, sol, _, _ = gait
+    return gait_funnel(sys_, sol, np.random.default_rng(0), steps=10)
+
+
+class _Law:
+    """The transverse law as a batched policy (phase from the last sample's, reset at a strike)."""
+
+    def __init__(self, sys_, L):
+        self.sys, self.L, self.tau, self.x = sys_, L, None, None
+
+    def __call__(self, t, X):
+        guess = None
+        if self.tau is not None:
+            guess = np.where(self.sys.impact_detected(self.x, X), self.L.frame.t[0], self.tau)
+        self.tau, _ = self.L.frame.phase(X, guess)
+        self.x = X.copy()
+        return transverse_law(self.L, self.sys, X, self.tau)
+
+
+def test_sections_are_the_guard_at_both_ends_and_transversal(gait):
+    sys_, sol, fr, _ = gait
+    n = np.array([1.0, 1.0, 0.0, 0.0]) / np.sqrt(2)        # theta_sw + theta_st = 0 in region units
+    assert abs(abs(fr.z[0] @ n) - 1) < 1e-9 and abs(abs(fr.z[-1] @ n) - 1) < 1e-9
+    assert np.all(np.einsum("ki,ki->k", fr.z, sol.xd0 / fr.D) > 0)
+    PP = fr.Pi @ np.swapaxes(fr.Pi, 1, 2)
+    assert np.allclose(PP, np.eye(3), atol=1e-12)
+    assert np.abs(np.einsum("kij,kj->ki", fr.Pi, fr.z)).max() < 1e-12
+    # dPi/dtau agrees with differences of Pi along the grid
+    assert np.abs(np.gradient(fr.Pi, fr.h, axis=0) - fr.Pid)[2:-2].max() < 0.05 * np.abs(fr.Pid).max()
+
+
+def test_phase_recovers_the_section_of_a_lifted_state(gait, rng):
+    _, sol, fr, _ = gait
+    tau = rng.uniform(fr.t[0], fr.t[-1], 200)
+    xp = 0.05 * rng.standard_normal((200, 3))
+    X = fr.lift(tau, xp)
+    got, found = fr.phase(X)
+    assert found.all()
+    assert np.abs(got - tau).max() < 1e-9
+    assert np.abs(fr.coordinates(X, got) - xp).max() < 1e-8
+    # from a guess a few milliseconds off, Newton alone lands on the same phase
+    got2, _ = fr.phase(X, guess=tau + 0.004)
+    assert np.abs(got2 - tau).max() < 1e-9
+
+
+def test_transverse_linearization_matches_the_exact_transverse_dynamics(gait):
+    sys_, sol, fr, L = gait
+    eps = 1e-6
+
+    def xperp_dot(k, xp, du):
+        tau = np.array([fr.t[k]])
+        X = fr.lift(tau, xp[None])[0]
+        yd = sys_.f(X, sol.u0[k] + du) / fr.D
+        x, fs, z, zt, Pi, Pid = fr.basis(tau)
+        y, fy = (X - x[0]) / fr.D, fs[0] / fr.D
+        taud = z[0] @ yd / (z[0] @ fy - zt[0] @ y)
+        return Pid[0] @ y * taud + Pi[0] @ (yd - fy * taud)
+
+    # at the collocation knots (every 4th row), where the nominal solves the dynamics exactly
+    for k in (4, 40, 88, len(fr.t) - 5):
+        A = np.stack([(xperp_dot(k, eps * e, 0) - xperp_dot(k, -eps * e, 0)) / (2 * eps) for e in np.eye(3)], 1)
+        B = (xperp_dot(k, np.zeros(3), eps) - xperp_dot(k, np.zeros(3), -eps)) / (2 * eps)
+        assert np.abs(A - L.A[k]).max() < 1e-6 * max(1.0, np.abs(L.A[k]).max())
+        assert np.abs(B - L.B[k][:, 0]).max() < 1e-6 * max(1.0, np.abs(L.B[k]).max())
+
+
+def test_jump_map_is_the_linearised_strike_between_the_end_sections(gait, rng):
+    sys_, sol, fr, L = gait
+    xp = 1e-4 * rng.standard_normal((20, 3))
+    X = fr.lift(np.full(20, fr.t[-1]), xp)                 # on the guard
+    assert np.abs(sys_.guard(X)).max() < 1e-12
+    Xp = sys_.reset(X)
+    tau, found = fr.phase(Xp, guess=np.full(20, fr.t[0]))
+    assert found.all() and np.abs(tau - fr.t[0]).max() < 1e-9   # the strike lands on the first section
+    got = fr.coordinates(Xp, tau)
+    assert np.abs(got - xp @ L.F.T).max() < 1e-3 * np.abs(xp).max()
+
+
+def test_periodic_riccati_contracts_and_a_phase_error_costs_nothing(gait):
+    sys_, sol, fr, L = gait
+    assert L.info["converged"]
+    assert max(L.info["floquet_moduli"]) < 0.8
+    # the law takes no clock: a state of the gait, whenever it comes, is at its own phase, with
+    # no transverse error and the nominal input
+    idx = np.arange(0, len(sol.t), 3)
+    tau, found = fr.phase(sol.x0[idx])
+    assert found.all() and np.abs(tau - sol.t[idx]).max() < 1e-12
+    assert np.abs(transverse_law(L, sys_, sol.x0[idx], tau) - sol.u0[idx]).max() < 1e-9
+
+
+def test_closed_loop_cycle_is_an_exact_periodic_orbit(gait):
+    sys_, sol, fr, L = gait
+    orbit = closed_loop_cycle(sys_, L)
+    assert abs(sys_.guard(orbit.x0[-1])) < 1e-9
+    assert np.abs(sys_.reset(orbit.x0[-1]) - orbit.x0[0]).max() < 1e-7
+    # the collocated cycle is within its knots' defects of it
+    assert np.abs(orbit.t[-1] - sol.t[-1]) < 1e-3
+    assert np.abs(orbit.x0 - sol.x0).max() < 1e-2
+
+
+def test_certified_funnel_states_walk_and_stay_inside(funnel):
+    """States drawn in the certified funnel at random phases, run under the transverse law in the
+    hybrid simulator at 1 kHz for four steps: none falls, each strikes every step, and each ends
+    inside the funnel at its phase (the funnel maps into itself)."""
+    sys_ = get_system("compass-gait")
+    fr = funnel.frame
+    rng = np.random.default_rng(7)
+    # (the last section is the guard itself: a state there is striking, not a start)
+    k = rng.integers(0, len(fr.t) - 1, 120)
+    xp = np.stack([ellipsoid_samples(funnel.S[i], funnel.rho[i], 1, rng)[0] for i in k])
+    X0 = fr.lift(fr.t[k], xp)
+    assert funnel.contains(sys_, X0).all()
+    roll = simulate(sys_, _Law(sys_, funnel.lqr), X0, 4 * fr.period, sys_.control_dt)
+    assert not roll.fallen.any()
+    assert roll.impacts.min() >= 3
+    assert funnel.contains(sys_, roll.x[:, -1]).all()
+
+
+def test_the_certificate_rejects_a_funnel_without_feedback(funnel):
+    """With the gains zeroed the open-loop gait is unstable: the same level must fail."""
+    sys_ = get_system("compass-gait")
+    L = funnel.lqr
+    dirs = unit_directions(3, 100, np.random.default_rng(1))
+    c, beta = funnel.info["level"], funnel.info["beta"]
+    assert level_ok(sys_, L, funnel.S, funnel.Sdot, c, beta, dirs)[0]
+    from dataclasses import replace
+    open_loop = replace(L, K=np.zeros_like(L.K))
+    assert not level_ok(sys_, open_loop, funnel.S, funnel.Sdot, c, beta, dirs)[0]
