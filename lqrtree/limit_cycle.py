@@ -347,7 +347,7 @@ def basin_trials(sys: System, basin: GridSolution, levels: np.ndarray, core: tup
     the first, with a strike in that period."""
     from .funnel import boundary_points, ellipsoid_samples, unit_directions
     from .policy import BatchPolicy
-    from .simulation import simulate
+    from .simulation import run_periods
     G, n = len(basin.t), sys.n
     T = basin.t[-1] - basin.t[0]
     X, k0 = [], []
@@ -375,18 +375,8 @@ def basin_trials(sys: System, basin: GridSolution, levels: np.ndarray, core: tup
     V0 = np.einsum("bi,bij,bj->b", d, basin.S[k0], d)
     # period by period; a state that has struck and is inside the core at the end of a period is
     # done (the core maps into itself: :func:`cycle_funnel`), one that fell has failed
-    ok = np.zeros(len(X), dtype=bool)
-    live = np.arange(len(X))
-    x = X.copy()
-    for j in range(periods):
-        roll = simulate(sys, pol, x, T, sys.control_dt, t0=j * T)
-        done = cycle_success(judge, roll, min_steps=1) if j > 0 else np.zeros(len(live), dtype=bool)
-        ok[live[done]] = True
-        go = ~done & ~roll.fallen
-        live, x = live[go], roll.x[go, -1]
-        pol.select(go)
-        if not len(live):
-            break
+    ok = run_periods(sys, pol, X, T, periods, lambda roll, j: cycle_success(judge, roll, min_steps=1) if j > 0
+                     else np.zeros(len(roll.x), dtype=bool))
     return k0, V0, ok
 
 
@@ -448,11 +438,15 @@ class GoalCycle:
     cycle: LimitCycle
     funnel: GridSolution
     rho: np.ndarray
-    core: tuple[np.ndarray, float]
+    core: tuple[np.ndarray, float] | None
     info: dict
+    #: phase-indexed goals (:func:`transverse_goal`): the transverse basin the rows stand for
+    transverse: object = None
 
     def tree(self):
-        return cycle_tree(self.system, self.funnel, self.rho, {"goal": self.info}, core=self.core)
+        t = cycle_tree(self.system, self.funnel, self.rho, {"goal": self.info}, core=self.core)
+        t.transverse = self.transverse
+        return t
 
 
 def sos_return_map_level(sys: System, sol: GridSolution, S0: np.ndarray, c_max: float, opts,
@@ -514,11 +508,34 @@ def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=No
                                                     **cycle.summary()})
 
 
+def transverse_goal(sys: System, gait: GaitOptions | None = None, seed: int = 0) -> GoalCycle:
+    """The phase-indexed goal (:mod:`lqrtree.funnels.transverse`): the gait, its transverse law and
+    certified funnel (the core, where success is judged), the transverse basin certified by
+    rollouts into it, and its rows as branches see them (:func:`~lqrtree.funnels.transverse.goal_rows`)."""
+    from .funnels.transverse import gait_funnel, goal_rows, transverse_basin
+    gait = gait or GaitOptions()
+    cycle = find_limit_cycle(sys, gait, seed=seed)
+    sol, rinfo = periodic_tvlqr(sys, cycle, gait)
+    rng = np.random.default_rng([seed, 17])
+    core = gait_funnel(sys, sol, rng)
+    basin = transverse_basin(sys, core, rng)
+    fr = core.frame
+    S, Sdot, K, rho = goal_rows(sys, basin, rng)
+    rows = GridSolution(fr.t, fr.x0, fr.u0, fr.xd0, S, Sdot, K)
+    info = {"riccati": rinfo, "funnel": core.info, "basin": basin.info, "funnels": "transverse",
+            **cycle.summary(), "period_s": fr.period}
+    return GoalCycle(sys, cycle, rows, rho, None, info, transverse=basin)
+
+
 def cycle_success(tree, roll, min_steps: int = 10) -> np.ndarray:
     """SPEC §3 success for a walker: at least ``min_steps`` heel strikes without a fall, and the
     final state inside the limit cycle's invariant funnel (the core, ``tree.core``) at the time of
     the cycle that best fits it (found by a fine scan of V, then Newton steps along the nominal's velocity: the funnel is thin enough
     along the flow that a millisecond off reads as outside)."""
+    tv = getattr(tree, "transverse", None)
+    if tv is not None:
+        # phase-indexed goal: inside its certified funnel at whatever phase the walker has
+        return (roll.impacts >= min_steps) & ~roll.fallen & tv.core.contains(tree.system, roll.x[:, -1])
     from .policy import _hermite
     goal = tree.pieces[0]
     sol = goal.sol

@@ -68,6 +68,9 @@ class BuildOptions:
     #: one collocation succeeds (measured on 40 region samples of the gait's tree: 0.3 s alone
     #: connects 2, these four leads 11; a failed solve takes ~0.2 s)
     leads_s: tuple[float, ...] = (0.3, 0.5, 0.7, 0.9)
+    #: limit-cycle goals: "time" (the funnel indexed by the cycle's clock, lqrtree.limit_cycle)
+    #: or "transverse" (indexed by phase, lqrtree.funnels.transverse; docs/transverse.md)
+    goal_funnel: str = "time"
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -115,8 +118,11 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
         # a limit cycle: one piece that hands over to itself through the impact; its core is
         # certified on the return map (by rollouts; with the sos verifier also by SoS on the
         # return map's Taylor model) and its basin by rollouts into the core (lqrtree.limit_cycle)
-        from .limit_cycle import goal_cycle
-        return goal_cycle(sys, verifier_options=opts.verifier_options, seed=int(rng.integers(2**31)),
+        from .limit_cycle import goal_cycle, transverse_goal
+        seed = int(rng.integers(2**31))
+        if opts.goal_funnel == "transverse":
+            return transverse_goal(sys, seed=seed).tree()
+        return goal_cycle(sys, verifier_options=opts.verifier_options, seed=seed,
                           verifier=opts.verifier).tree()
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)

@@ -72,6 +72,9 @@ class BatchPolicy:
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
+        #: a phase-indexed goal (tree.transverse): loops on the goal follow its transverse law,
+        #: each with its own phase, and states in its basin are sent to it
+        self.tv = getattr(tree, "transverse", None)
 
     # ---- state --------------------------------------------------------------------------
     def reset(self, batch: int = 1) -> None:
@@ -81,16 +84,29 @@ class BatchPolicy:
         self.t_prev = np.zeros(batch)
         self.u_prev = np.zeros((batch, self.sys.m))
         self.last_lookup = np.full(batch, -np.inf)
+        self.goal_tau = np.full(batch, np.nan)
 
     def select(self, keep: np.ndarray) -> None:
         """Keep only the closed loops ``keep`` (a mask or indices), in that order."""
-        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup"):
+        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau"):
             setattr(self, name, getattr(self, name)[keep])
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
         inside) or, for trees that say ``meta["lookup"] == "cost_to_go"``, the least V; states
         in no funnel get the row with the smallest V / rho."""
+        fl = self.fl
+        if self.tv is not None:
+            inb = self.tv.contains(self.sys, X)
+            if inb.any():
+                out = np.zeros(len(X), dtype=int)          # the goal's first row: its law reads no clock
+                if (~inb).any():
+                    out[~inb] = self.lookup_rows(X[~inb])
+                return out
+        return self.lookup_rows(X)
+
+    def lookup_rows(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`lookup` among the flat rows' funnel slices only."""
         fl = self.fl
         if len(X) == 1:
             # one state (the single-loop controller): the tree's box-prefiltered containment test
@@ -272,8 +288,29 @@ class BatchPolicy:
         else:
             u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
         u = self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
+        if self.tv is not None:
+            u = self._goal_law(X, u, hit if self.hybrid and not new.all() else None)
         if self.hybrid:
             self.u_prev = u
+        return u
+
+    def _goal_law(self, X: np.ndarray, u: np.ndarray, struck) -> np.ndarray:
+        """Loops on the goal take the transverse law at their own phase (from the last one, from the
+        first section after a strike, by the global search when unknown)."""
+        on = self.stay[self.piece]
+        self.goal_tau[~on] = np.nan
+        if not on.any():
+            return u
+        fr = self.tv.core.frame
+        guess = self.goal_tau[on]
+        if struck is not None:
+            guess = np.where(struck[on], fr.t[0], guess)
+        guess = np.where(np.isfinite(guess), guess, -1e3)       # far off: the search takes over
+        tau, _ = fr.phase(X[on], guess)
+        self.goal_tau[on] = tau
+        from .control.transverse import transverse_law
+        u = u.copy()
+        u[on] = transverse_law(self.tv.core.lqr, self.sys, X[on], tau)
         return u
 
 
@@ -298,6 +335,7 @@ class TreeController:
         self._t_prev = 0.0
         self._u_prev = np.zeros(len(self._umin))
         self._last_lookup = -np.inf
+        self._goal_tau, self._x_prev_goal = None, None
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
@@ -392,8 +430,25 @@ class TreeController:
         else:
             u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
         u = np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
+        if b.tv is not None:
+            u = self._goal_law(x, u)
         self._u_prev = u
         return u
+
+    def _goal_law(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """BatchPolicy._goal_law for this loop (its phase kept from call to call)."""
+        b = self._b
+        if not b.stay[self._p]:
+            self._goal_tau = None
+            return u
+        fr = b.tv.core.frame
+        guess = None if self._goal_tau is None else np.array([self._goal_tau])
+        if guess is not None and self._x_prev_goal is not None and b.sys.impact_detected(self._x_prev_goal, x):
+            guess = np.array([fr.t[0]])
+        tau, _ = fr.phase(x[None], guess)
+        self._goal_tau, self._x_prev_goal = float(tau[0]), x.copy()
+        from .control.transverse import transverse_law
+        return transverse_law(b.tv.core.lqr, b.sys, x[None], tau)[0]
 
     @property
     def piece(self) -> int:

@@ -124,3 +124,21 @@ def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0
         xs[:, k + 1] = x
     us[:, -1] = us[:, -2] if steps else 0.0
     return Rollout(T, xs, us, impacts, fallen, times)
+
+
+def run_periods(sys: System, policy, X: np.ndarray, period: float, periods: int, done) -> np.ndarray:
+    """Run ``policy`` (with ``select(mask)``) from X period by period, for at most ``periods``;
+    after period j, ``done(roll, j)`` marks the loops that have succeeded, which stop there, and
+    fallen loops stop as failures.  Returns the success mask."""
+    ok = np.zeros(len(X), dtype=bool)
+    live, x = np.arange(len(X)), np.asarray(X, float).copy()
+    for j in range(periods):
+        roll = simulate(sys, policy, x, period, sys.control_dt, t0=j * period)
+        fin = done(roll, j) & ~roll.fallen
+        ok[live[fin]] = True
+        go = ~fin & ~roll.fallen
+        live, x = live[go], roll.x[go, -1]
+        policy.select(go)
+        if not len(live):
+            break
+    return ok

@@ -52,6 +52,9 @@ class Tree:
     #: limit-cycle goals: (S on the goal piece's grid, level) of the cycle's invariant core, where
     #: success is judged; the goal piece's own funnel is its (larger) basin.  None: the goal funnel
     core: tuple[np.ndarray, float] | None = None
+    #: phase-indexed walker goals: the transverse basin (lqrtree.funnels.transverse) the goal
+    #: piece's rows stand for; its core is where success is judged.  None: time-indexed goal
+    transverse: object = None
 
     def __post_init__(self):
         self._flat = None
@@ -61,7 +64,7 @@ class Tree:
         """A tree to grow or falsify on its own: fresh funnel levels and metadata; the nominals and
         gains (never changed once made) are shared."""
         return Tree(self.system, [replace(p, rho=p.rho.copy()) for p in self.pieces], dict(self.meta),
-                    self.core)
+                    self.core, self.transverse)
 
     @property
     def n_nodes(self) -> int:
@@ -147,6 +150,8 @@ class Tree:
         pre-impact piece reach across the guard, but the mode's dynamics end there."""
         if not self.system.admissible(np.asarray(x, float)):
             return False
+        if self.transverse is not None and self.transverse.contains(self.system, np.asarray(x, float))[0]:
+            return True
         if self.meta.get("lookup") == "cost_to_go":
             xw = self.system.wrap(np.asarray(x, float))
             if not self.system.sample_region.contains(xw):
@@ -191,6 +196,10 @@ class Tree:
         if self.core is not None:
             arrays["goal_core_S"] = np.asarray(self.core[0], float)
             meta["goal_core_level"] = float(self.core[1])
+        if self.transverse is not None:
+            from .funnels.transverse import basin_arrays, basin_info
+            arrays.update(basin_arrays(self.transverse))
+            meta["goal_transverse"] = basin_info(self.transverse)
         arrays["metadata"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         d = os.path.dirname(os.path.abspath(path))
         os.makedirs(d, exist_ok=True)
@@ -253,11 +262,17 @@ def load(path: str | os.PathLike) -> Tree:
                     or not isinstance(cl, (int, float)) or not cl > 0):
                 raise TreeFileError(f"{path}: the goal's core is malformed")
             core = (cS, float(cl))
+        transverse = None
+        if "tv_t" in data:
+            from .funnels.transverse import basin_from_arrays
+            transverse = basin_from_arrays(data, meta.get("goal_transverse", {}))
+            if len(transverse.core.frame.t) != offs[1]:
+                raise TreeFileError(f"{path}: the goal's transverse funnel is malformed")
     except KeyError as exc:
         raise TreeFileError(f"{path}: missing entry {exc}") from None
     except ValueError as exc:
         if isinstance(exc, TreeFileError):
             raise
         raise TreeFileError(f"{path}: {exc}") from None
-    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version", "goal_core_level")}
-    return Tree(system, pieces, meta, core)
+    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version", "goal_core_level", "goal_transverse")}
+    return Tree(system, pieces, meta, core, transverse)

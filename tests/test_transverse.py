@@ -3,7 +3,7 @@ certified phase-indexed funnel."""
 import numpy as np
 import pytest
 
-from lqrtree.control.transverse import (closed_loop_cycle, frame_for_cycle, periodic_transverse_lqr,
+from lqrtree.control.transverse import (TransversePolicy, closed_loop_cycle, frame_for_cycle, periodic_transverse_lqr,
                                         transverse_law)
 from lqrtree.funnels.transverse import gait_funnel, level_ok
 from lqrtree.funnel import ellipsoid_samples, unit_directions
@@ -25,21 +25,6 @@ def gait():
 def funnel(gait):
     sys_, sol, _, _ = gait
     return gait_funnel(sys_, sol, np.random.default_rng(0), steps=10)
-
-
-class _Law:
-    """The transverse law as a batched policy (phase from the last sample's, reset at a strike)."""
-
-    def __init__(self, sys_, L):
-        self.sys, self.L, self.tau, self.x = sys_, L, None, None
-
-    def __call__(self, t, X):
-        guess = None
-        if self.tau is not None:
-            guess = np.where(self.sys.impact_detected(self.x, X), self.L.frame.t[0], self.tau)
-        self.tau, _ = self.L.frame.phase(X, guess)
-        self.x = X.copy()
-        return transverse_law(self.L, self.sys, X, self.tau)
 
 
 def test_sections_are_the_guard_at_both_ends_and_transversal(gait):
@@ -135,7 +120,7 @@ def test_certified_funnel_states_walk_and_stay_inside(funnel):
     xp = np.stack([ellipsoid_samples(funnel.S[i], funnel.rho[i], 1, rng)[0] for i in k])
     X0 = fr.lift(fr.t[k], xp)
     assert funnel.contains(sys_, X0).all()
-    roll = simulate(sys_, _Law(sys_, funnel.lqr), X0, 4 * fr.period, sys_.control_dt)
+    roll = simulate(sys_, TransversePolicy(sys_, funnel.lqr), X0, 4 * fr.period, sys_.control_dt)
     assert not roll.fallen.any()
     assert roll.impacts.min() >= 3
     assert funnel.contains(sys_, roll.x[:, -1]).all()
@@ -151,3 +136,72 @@ def test_the_certificate_rejects_a_funnel_without_feedback(funnel):
     from dataclasses import replace
     open_loop = replace(L, K=np.zeros_like(L.K))
     assert not level_ok(sys_, open_loop, funnel.S, funnel.Sdot, c, beta, dirs)[0]
+
+
+@pytest.fixture(scope="module")
+def transverse_tree(funnel):
+    """The goal tree of a phase-indexed walker goal, its basin set to the certified funnel's
+    own balls (a stand-in: the rollout certificate of the basin takes minutes)."""
+    from lqrtree.funnels.transverse import TransverseBasin, goal_rows
+    from lqrtree.control import GridSolution
+    from lqrtree.limit_cycle import cycle_tree
+    sys_ = get_system("compass-gait")
+    fr = funnel.frame
+    r_ball = funnel.rho / np.linalg.eigvalsh(funnel.S).max(axis=1)       # balls inside the funnel
+    basin = TransverseBasin(funnel, r_ball, {"verifier": "test stand-in"})
+    S, Sd, K, rho = goal_rows(sys_, basin, np.random.default_rng(2))
+    tree = cycle_tree(sys_, GridSolution(fr.t, fr.x0, fr.u0, fr.xd0, S, Sd, K), rho,
+                      {"goal": {"period_s": fr.period}})
+    tree.transverse = basin
+    return tree
+
+
+def test_basin_trials_pass_small_balls_and_fail_large_ones(funnel):
+    from lqrtree.funnels.transverse import basin_trials
+    sys_ = get_system("compass-gait")
+    tested = np.array([0, 40, 80])
+    G = len(funnel.frame.t)
+    _, _, ok = basin_trials(sys_, funnel, np.full(G, 1e-4), np.random.default_rng(0), tested, periods=4, per_start=6)
+    assert ok.all()
+    _, _, ok = basin_trials(sys_, funnel, np.full(G, 1.0), np.random.default_rng(0), tested, periods=4, per_start=12)
+    assert not ok.all()
+
+
+def test_goal_rows_lie_in_the_basin(transverse_tree, rng):
+    sys_ = get_system("compass-gait")
+    tv = transverse_tree.transverse
+    fl = transverse_tree.flat()
+    k = rng.integers(0, len(fl["t"]) - 1, 200)
+    from lqrtree.funnel import ellipsoid_samples
+    X = np.stack([fl["x0"][i] + ellipsoid_samples(fl["S"][i], fl["rho"][i], 1, rng)[0] for i in k])
+    adm = sys_.admissible(X)
+    assert tv.contains(sys_, X[adm]).mean() > 0.98
+
+
+def test_transverse_goal_round_trips_and_drives_the_policy(transverse_tree, funnel, tmp_path):
+    import lqrtree
+    sys_ = get_system("compass-gait")
+    transverse_tree.save(tmp_path / "tree.npz")
+    back = lqrtree.load(tmp_path)
+    assert back.transverse is not None
+    for name in ("z", "zd", "x0", "D"):
+        assert np.array_equal(getattr(back.transverse.core.frame, name), getattr(funnel.frame, name))
+    assert np.array_equal(back.transverse.core.lqr.K, funnel.lqr.K)
+    fr = funnel.frame
+    r30 = back.transverse.rho[30]
+    x = fr.lift(np.array([fr.t[30]]), 0.5 * np.sqrt(r30) * np.array([[0.6, -0.8, 0.0]]))[0]
+    assert back.contains(x)
+    assert not back.contains(fr.lift(np.array([fr.t[30]]), 2.0 * np.sqrt(r30) * np.array([[0.6, -0.8, 0.0]]))[0])
+    # the public controller follows the transverse law on the goal, whatever its clock
+    for tree in (transverse_tree, back):
+        ctrl = tree.controller()
+        ctrl.reset()
+        u = ctrl(123.4, x)
+        tau, _ = fr.phase(x[None])
+        assert np.allclose(u, transverse_law(funnel.lqr, sys_, x[None], tau)[0], atol=1e-9)
+    # and so does the batched policy, which walks the state on without a fall
+    from lqrtree.evaluation import goal_success, rollouts
+    X0 = fr.lift(fr.t[[10, 50, 90]], 0.3 * np.sqrt(transverse_tree.transverse.rho[[10, 50, 90]])[:, None]
+                 * np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))
+    ok = goal_success(back, rollouts(back, X0, duration=10 * fr.period + 0.5))
+    assert ok.all()

@@ -427,6 +427,34 @@ def transverse_law(L: TransverseLQR, sys: System, X: np.ndarray, tau: np.ndarray
     return sys.saturate(u0 - np.einsum("bij,bj->bi", K, xp))
 
 
+class TransversePolicy:
+    """The transverse law as a batched policy ``policy(t, X) -> U`` for the hybrid simulator or any
+    host that hands it states: each loop's phase by Newton from its last sample's, from the first
+    section after a strike seen in the state stream (``sys.impact_detected``), by the global search
+    on its first call.  It never reads the clock."""
+
+    def __init__(self, sys: System, L: TransverseLQR):
+        self.sys, self.L = sys, L
+        self.reset()
+
+    def reset(self):
+        self.tau, self.x = None, None
+
+    def select(self, keep):
+        """Keep only the loops ``keep`` (mask or indices)."""
+        if self.tau is not None:
+            self.tau, self.x = self.tau[keep], self.x[keep]
+
+    def __call__(self, t, X):
+        X = np.atleast_2d(np.asarray(X, float))
+        guess = None
+        if self.tau is not None and len(self.tau) == len(X):
+            guess = np.where(self.sys.impact_detected(self.x, X), self.L.frame.t[0], self.tau)
+        self.tau, _ = self.L.frame.phase(X, guess)
+        self.x = X.copy()
+        return transverse_law(self.L, self.sys, X, self.tau)
+
+
 def closed_loop_cycle(sys: System, L: TransverseLQR, periods: int = 15, rtol: float = 1e-9,
                       tol: float = 1e-8) -> GridSolution:
     """The periodic orbit of the continuous closed loop under the transverse law, on a uniform grid

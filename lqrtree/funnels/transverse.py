@@ -135,7 +135,7 @@ def level_ok(sys: System, L: TransverseLQR, S: np.ndarray, Sdot: np.ndarray, c: 
 
 def certify(sys: System, L: TransverseLQR, rng: np.random.Generator, form=None, directions: int = 200,
             betas: tuple[float, ...] = (0.0, 0.1, 0.3, 0.7), c_max: float = 100.0,
-            steps: int = 30) -> TransverseFunnel:
+            steps: int = 14) -> TransverseFunnel:
     """The largest certified c (bisection in log c) for each decay beta; the funnel with the
     largest mean level rho over the step.  Raises RuntimeError if no level passes."""
     S, Sdot = closed_loop_form(L) if form is None else form
@@ -183,3 +183,163 @@ def gait_funnel(sys: System, sol, rng: np.random.Generator, decay: float = 1.0,
     fun.info.update(decay=decay, floquet_moduli=L.info["floquet_moduli"],
                     chart_radius_min=L.info["chart_radius_min"], period_s=L.frame.period)
     return fun
+
+
+@dataclass
+class TransverseBasin:
+    """The goal set branches end in: {|x_perp|^2 <= rho(tau)} in region units around every
+    section, levels certified by rollouts into the certified funnel (``core``)."""
+
+    core: TransverseFunnel
+    rho: np.ndarray          #: (G,)
+    info: dict
+
+    def evaluate(self, X: np.ndarray, guess: np.ndarray | None = None):
+        """(V, rho, tau, found): V = |x_perp|^2 at each state's phase."""
+        fr = self.core.frame
+        X = np.atleast_2d(np.asarray(X, float))
+        tau, found = fr.phase(X, guess)
+        tc = np.clip(tau, fr.t[0], fr.t[-1])
+        xp = fr.coordinates(X, tc)
+        i0, a = self.core.rows(tc)
+        return np.einsum("bi,bi->b", xp, xp), (1 - a) * self.rho[i0] + a * self.rho[i0 + 1], tau, found
+
+    def contains(self, sys: System, X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, float))
+        V, rho, tau, found = self.evaluate(X)
+        fr = self.core.frame
+        tc = np.clip(tau, fr.t[0], fr.t[-1])
+        return (found & (tau >= fr.t[0]) & (tau <= fr.t[-1]) & (V <= rho) & sys.admissible(X)
+                & (fr.chart_margin(X, tc) > 0))
+
+
+def basin_trials(sys: System, core: TransverseFunnel, levels: np.ndarray, rng: np.random.Generator,
+                 tested: np.ndarray, periods: int = 10, per_start: int = 24, uniform: bool = False):
+    """States on (2/3) and inside (1/3) the balls |x_perp|^2 <= levels[k] of the ``tested``
+    sections (or, with ``uniform``, each on the boundary of a level drawn in (0, levels[k]]), run
+    under the transverse law period by period: (section, V at the start, success), success =
+    no fall and inside the core at the end of a period after the first."""
+    from ..control.transverse import TransversePolicy
+    from ..simulation import run_periods
+    fr = core.frame
+    p = fr.Pi.shape[1]
+    K, XP = [], []
+    for k in tested:
+        d = rng.standard_normal((per_start, p))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        if uniform:
+            r = np.sqrt(levels[k] * rng.uniform(0, 1, per_start))
+        else:
+            nb = per_start * 2 // 3
+            r = np.sqrt(levels[k]) * np.concatenate([np.ones(nb), rng.uniform(0, 1, per_start - nb) ** (1 / p)])
+        K.append(np.full(per_start, k))
+        XP.append(r[:, None] * d)
+    k0, xp = np.concatenate(K), np.concatenate(XP)
+    X = fr.lift(fr.t[k0], xp)
+    keep = sys.admissible(X) & (fr.chart_margin(X, fr.t[k0]) > 0)
+    k0, xp, X = k0[keep], xp[keep], X[keep]
+    V0 = np.einsum("bi,bi->b", xp, xp)
+    ok = run_periods(sys, TransversePolicy(sys, core.lqr), X, fr.period, periods,
+                     lambda roll, j: core.contains(sys, roll.x[:, -1]) if j > 0 else np.zeros(len(roll.x), bool))
+    return k0, V0, ok
+
+
+def transverse_basin(sys: System, core: TransverseFunnel, rng: np.random.Generator, c_max: float = 0.25,
+                     periods: int = 10, stride: int = 6, max_rounds: int = 16,
+                     shrink: float = 0.8) -> TransverseBasin:
+    """Levels of the basin phase by phase, as the time-indexed basin's (a first round spread over
+    (0, c_max], then rounds on the boundaries and inside until two in a row have no failure; a
+    failure lowers its section's level below it; between tested sections the smaller neighbour's).
+    Falsification by rollouts (Reist & Tedrake's idea), not a proof."""
+    fr = core.frame
+    G = len(fr.t)
+    tested = np.arange(0, G - 1, stride)
+    level = np.full(G, c_max)
+
+    def spread(lv):
+        vals = lv[tested]
+        nxt = np.append(vals[1:], vals[0])
+        idx = np.minimum(np.arange(G) // stride, len(tested) - 1)
+        out = np.minimum(vals[idx], nxt[idx])
+        out[tested] = vals
+        return out
+
+    def lower(k0, V0, ok):
+        for k in np.unique(k0[~ok]):
+            level[k] = min(level[k], shrink * float(V0[(k0 == k) & ~ok].min()))
+
+    k0, V0, ok = basin_trials(sys, core, spread(level), rng, tested, periods, uniform=True)
+    lower(k0, V0, ok)
+    rounds = [{"states": int(len(ok)), "failed": int((~ok).sum()), "spread": True}]
+    clean = 0
+    while clean < 2 and len(rounds) < max_rounds:
+        k0, V0, ok = basin_trials(sys, core, spread(level), rng, tested, periods)
+        rounds.append({"states": int(len(ok)), "failed": int((~ok).sum())})
+        clean = clean + 1 if ok.all() else 0
+        if not ok.all():
+            lower(k0, V0, ok)
+    rho = spread(level)
+    if clean < 2:
+        raise RuntimeError(f"the transverse basin did not settle in {max_rounds} rounds ({rounds})")
+    return TransverseBasin(core, rho, {"verifier": "rollouts into the transverse funnel", "periods": periods,
+                                       "level": float(rho.min()), "level_max": float(rho.max()),
+                                       "shape": "region-unit ball in x_perp", "rounds": rounds})
+
+
+def goal_rows(sys: System, basin: TransverseBasin, rng: np.random.Generator, phase_halfwidth: float = 0.03,
+              directions: int = 64, shrink: float = 0.8):
+    """The basin as a time-indexed branch sees its target, section by section: (x*, u*, f*, S_k,
+    K_k, rho_k) with S_k = L_k'L_k + (rho_B / dtau^2) g_k g_k', x_perp ~ L_k dx linearised
+    (L_k = Pi D^-1 (I - f* g'), g = D^-1 z / z'D^-1 f*, so g'dx is the phase offset) and the phase
+    bounded by +-``phase_halfwidth`` s; K_k = K_perp L_k; rho_k the basin's level, shrunk until
+    every admissible sampled point of the slice's boundary lies in the basin (the exact test).
+    Branches planned to these rows end inside the basin."""
+    fr = basin.core.frame
+    G, n = len(fr.t), len(fr.D)
+    Dinv = np.diag(1 / fr.D)
+    g = (fr.z / fr.D) / np.einsum("ki,ki->k", fr.z, fr.xd0 / fr.D)[:, None]       # (G, n)
+    Lk = fr.Pi @ Dinv @ (np.eye(n)[None] - fr.xd0[:, :, None] * g[:, None, :])     # (G, n-1, n)
+    S = np.swapaxes(Lk, 1, 2) @ Lk + (basin.rho / phase_halfwidth ** 2)[:, None, None] * (g[:, :, None] * g[:, None, :])
+    K = basin.core.lqr.K @ Lk
+    dirs = unit_directions(n, directions, rng)
+    rho = basin.rho.copy()
+    for k in range(G):
+        while rho[k] > 1e-9 * basin.rho[k]:
+            X = fr.x0[k] + boundary_points(S[k], rho[k], dirs)
+            adm = sys.admissible(X)
+            if basin.contains(sys, X[adm]).all():
+                break
+            rho[k] *= shrink
+    return S, np.gradient(S, fr.h, axis=0), K, rho
+
+
+_ARRAYS = ("t", "x0", "xd0", "u0", "D", "z", "zd", "w")
+
+
+def basin_arrays(b: TransverseBasin) -> dict:
+    """Plain arrays of a basin, its core and their frame, for a tree file (prefix ``tv_``)."""
+    fr, L = b.core.frame, b.core.lqr
+    out = {f"tv_{k}": np.asarray(getattr(fr, k), float) for k in _ARRAYS}
+    out.update(tv_A=L.A, tv_B=L.B, tv_S=L.S, tv_Sdot=L.Sdot, tv_K=L.K, tv_F=L.F, tv_VS=b.core.S,
+               tv_VSdot=b.core.Sdot, tv_core_rho=b.core.rho, tv_basin_rho=b.rho)
+    return out
+
+
+def basin_info(b: TransverseBasin) -> dict:
+    return {"frame": b.core.frame.info, "lqr": b.core.lqr.info, "core": b.core.info, "basin": b.info}
+
+
+def basin_from_arrays(data: dict, info: dict) -> TransverseBasin:
+    """The inverse of :func:`basin_arrays` (shapes checked against the frame's grid)."""
+    fr = TransverseFrame(*(np.asarray(data[f"tv_{k}"], float) for k in _ARRAYS), info.get("frame", {}))
+    G, n = fr.x0.shape
+    p = n - 1
+    want = {"tv_A": (G, p, p), "tv_S": (G, p, p), "tv_Sdot": (G, p, p), "tv_VS": (G, p, p),
+            "tv_VSdot": (G, p, p), "tv_F": (p, p), "tv_core_rho": (G,), "tv_basin_rho": (G,)}
+    for k, shp in want.items():
+        if data[k].shape != shp or not np.all(np.isfinite(data[k])):
+            raise ValueError(f"array {k!r} is malformed")
+    L = TransverseLQR(fr, data["tv_A"], data["tv_B"], data["tv_S"], data["tv_Sdot"], data["tv_K"],
+                      data["tv_F"], info.get("lqr", {}))
+    core = TransverseFunnel(L, data["tv_VS"], data["tv_VSdot"], data["tv_core_rho"], info.get("core", {}))
+    return TransverseBasin(core, data["tv_basin_rho"], info.get("basin", {}))
