@@ -1,0 +1,40 @@
+"""benchmarks/ceiling.py: its states are evaluate's, and its core runs on two states (a few seconds:
+the gait without its certified funnels, which take a minute)."""
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+import ceiling  # noqa: E402
+
+from lqrtree import evaluation  # noqa: E402
+from lqrtree.limit_cycle import basin_shape, cycle_shape, cycle_tree, find_limit_cycle, periodic_tvlqr  # noqa: E402
+from lqrtree.systems.compass_gait import CompassGait  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def walker():
+    return CompassGait()
+
+
+def test_the_states_are_those_evaluate_draws(walker, monkeypatch):
+    seen = []
+    monkeypatch.setattr(evaluation, "rollouts", lambda tree, X, **kw: seen.append(X.copy()))
+    monkeypatch.setattr(evaluation, "goal_success", lambda tree, roll: np.zeros(len(seen[-1]), bool))
+    evaluation.evaluate(SimpleNamespace(system=walker, contains=lambda x: False), 7, 3)
+    np.testing.assert_array_equal(seen[0], ceiling.region_states(walker, 7, 3))
+
+
+def test_core_plans_and_rolls_out_two_states(walker):
+    sol, _ = periodic_tvlqr(walker, find_limit_cycle(walker))
+    core = (cycle_shape(walker, sol, jump="resync").S, 0.006)
+    goal = cycle_tree(walker, basin_shape(walker, sol), np.full(len(sol.t), 0.01), core=core)
+    X = ceiling.region_states(walker, 6, 0)[3:5]      # two states with a trajectory a step ahead
+    res = ceiling.ceiling(goal, X, leads=(0.9,), time_limit=20.0)
+    for row in res["states"]:
+        assert row["feasible"] and row["strikes"] == 1 and row["trajectories"] == 1
+        assert isinstance(row["success"], bool) and "rollout_ok" in row["tries"][0]
+    assert not ceiling.goal_only(goal).pieces[0].stationary
