@@ -58,6 +58,11 @@ class CollocationOptions:
     #: their strike where the swing foot rose out of the ground, and states in their funnels
     #: struck ~50 ms late and fell.  (The gait strikes at about -4.6; those pieces at +0.2..+1.5.)
     strike_rate_min: float = 0.1
+    #: at every planned strike the state is this far inside the guard's active side
+    #: (``System.guard_active_normal``: a walker's swing leg in front, by this many rad); without
+    #: it a quarter of the trajectories collocated into the walker's gait "struck" with the swing
+    #: leg behind, which the simulator (and Drake) never do, and their rollouts fell
+    strike_clearance: float = 0.05
 
 
 @dataclass
@@ -208,12 +213,19 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         prog.AddConstraint(_autodiff(fun), np.array([-np.inf]), np.array([-opt.strike_rate_min]),
                            np.concatenate([z[src_idx], z[u_idx]]))
 
+    def strike_side(src_idx):
+        a = sys.guard_active_normal
+        if a is not None:
+            prog.AddLinearConstraint(np.asarray(a, float)[None], [opt.strike_clearance], [np.inf], z[src_idx])
+
     for s in range(impacts):
         impact_constraint(lay.x_idx[s][-1], lay.x_idx[s + 1][0])
         strike_direction(lay.x_idx[s][-1], lay.u_idx[s][-1])
+        strike_side(lay.x_idx[s][-1])
     if periodic:
         impact_constraint(lay.x_idx[-1][-1], lay.x_idx[0][0])
         strike_direction(lay.x_idx[-1][-1], lay.u_idx[-1][-1])
+        strike_side(lay.x_idx[-1][-1])
 
     # ---- boundary conditions, input and duration limits --------------------------------------
     if x_start is not None:

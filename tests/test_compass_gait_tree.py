@@ -122,10 +122,12 @@ def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker,
     tree.save(str(path))
     back = lqrtree.load(str(path))
     np.testing.assert_array_equal(back.flat()["rho"], tree.flat()["rho"])
-    # every planned strike is a downward crossing of the guard, as the simulator's (and a foot's)
+    # every planned strike is a downward crossing of the guard, as the simulator's (and a foot's),
+    # with the swing leg in front (a real strike, not the walker stepping backwards)
     for p in tree.pieces:
         if p.impact:
             assert walker.guard_gradient(p.sol.x0[-1]) @ p.sol.xd0[-1] <= -0.1 + 1e-3
+            assert p.sol.x0[-1, 1] - p.sol.x0[-1, 0] >= 0.05 - 1e-6 and walker.guard_active(p.sol.x0[-1])
     # states drawn inside every funnel of the tree (random rows) walk 10 steps into the cycle
     from lqrtree.evaluation import funnel_states, rollouts, goal_success
     X = funnel_states(tree, np.random.default_rng(3), 100)

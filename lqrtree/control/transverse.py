@@ -127,6 +127,8 @@ class TransverseFrame:
         self.W = q[:, 1:n].T * np.sign(q[:, 0] @ self.w)
         self.Pi, self.Pid = _rotation_basis(self.z, self.zd, self.w, self.W)
         self.h = float(self.t[1] - self.t[0])
+        self._v = np.concatenate([self.x0, self.z], axis=1)
+        self._vd = np.concatenate([self.xd0, self.zd], axis=1)
 
     @property
     def period(self) -> float:
@@ -142,25 +144,29 @@ class TransverseFrame:
         i0 = np.clip(np.floor(g).astype(int), 0, G - 2)
         a = np.clip(g - i0, 0.0, 1.0)
         beyond = tau - np.clip(tau, self.t[0], self.t[-1])
-        x, xd = _hermite(self.x0, self.xd0, i0, a, self.h)
+        n = self.x0.shape[1]
+        v, vd = _hermite(self._v, self._vd, i0, a, self.h)       # state and normal in one pass
+        x, xd, z, zt = v[:, :n], vd[:, :n], v[:, n:], vd[:, n:]
         end = np.where(beyond > 0, i0 + 1, i0)
-        x = x + beyond[:, None] * self.xd0[end]
-        xd = np.where((beyond != 0)[:, None], self.xd0[end], xd)
-        z, zt = _hermite(self.z, self.zd, i0, a, self.h)
-        zt = np.where((beyond != 0)[:, None], 0.0, zt)
+        late = beyond != 0
+        if late.any():
+            x = x + beyond[:, None] * self.xd0[end]
+            xd = np.where(late[:, None], self.xd0[end], xd)
+            zt = np.where(late[:, None], 0.0, zt)
         nz = np.linalg.norm(z, axis=1, keepdims=True)
         z = z / nz
         zt = (zt - z * np.einsum("bi,bi->b", z, zt)[:, None]) / nz
         return i0, a, x, xd, z, zt
 
-    def phase(self, X: np.ndarray, guess: np.ndarray | None = None,
-              iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    def phase(self, X: np.ndarray, guess: np.ndarray | None = None, iterations: int = 3,
+              search: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(tau, found) of states X (B, n): the section each lies on.  From ``guess`` (e.g. the
         last sample's phase) by Newton steps on h(tau) = z'(y - y*); where that does not settle
         on a root (or without a guess), by a global search for the sign change of h nearest in the
         scaled metric (with one extra row before the start and after the end, along the end
         velocities, for states a little early or late), then Newton steps.  ``found`` is False
-        where no section crosses near the state (then tau is the nearest grid row's)."""
+        where no section crosses near the state (then tau is the nearest grid row's).  ``search``
+        (a mask) limits the global search to those rows; the others keep their guess."""
         X = np.atleast_2d(np.asarray(X, float))
         tau = np.empty(len(X))
         found = np.zeros(len(X), dtype=bool)
@@ -168,7 +174,9 @@ class TransverseFrame:
         if guess is not None:
             tau[:], found[:] = np.broadcast_to(np.asarray(guess, float), (len(X),)), True
             tau, res = self._newton(X, tau, found, iterations)
-            todo = np.nonzero(res > 1e-9)[0]
+            bad = res > 1e-6
+            found &= ~bad
+            todo = np.nonzero(bad if search is None else bad & search)[0]
         if len(todo):
             t2, f2 = self._search(X[todo])
             t2, res = self._newton(X[todo], t2, f2, iterations)
@@ -240,12 +248,12 @@ class TransverseFrame:
 def _hermite(v, vd, i0, a, h):
     """Cubic Hermite value and derivative between rows i0 and i0+1 at fraction a."""
     a = a[:, None]
-    h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
-    h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
-    val = h00 * v[i0] + h10 * h * vd[i0] + h01 * v[i0 + 1] + h11 * h * vd[i0 + 1]
-    d00, d10 = (6 * a**2 - 6 * a) / h, 3 * a**2 - 4 * a + 1
-    d01, d11 = (-6 * a**2 + 6 * a) / h, 3 * a**2 - 2 * a
-    der = d00 * v[i0] + d10 * vd[i0] + d01 * v[i0 + 1] + d11 * vd[i0 + 1]
+    a2 = a * a
+    a3 = a2 * a
+    p0, p1, d0, d1 = v[i0], v[i0 + 1], vd[i0], vd[i0 + 1]
+    dp = p1 - p0
+    val = p0 + (3 * a2 - 2 * a3) * dp + h * ((a3 - 2 * a2 + a) * d0 + (a3 - a2) * d1)
+    der = (6 * a - 6 * a2) / h * dp + (3 * a2 - 4 * a + 1) * d0 + (3 * a2 - 2 * a) * d1
     return val, der
 
 
@@ -437,20 +445,27 @@ class TransversePolicy:
         self.sys, self.L = sys, L
         self.reset()
 
+    #: loops off every chart search for their section again only every this many calls (the
+    #: global search dominates a rollout's cost otherwise)
+    search_every: int = 10
+
     def reset(self):
-        self.tau, self.x = None, None
+        self.tau, self.x, self.lost, self.calls = None, None, None, 0
 
     def select(self, keep):
         """Keep only the loops ``keep`` (mask or indices)."""
         if self.tau is not None:
-            self.tau, self.x = self.tau[keep], self.x[keep]
+            self.tau, self.x, self.lost = self.tau[keep], self.x[keep], self.lost[keep]
 
     def __call__(self, t, X):
         X = np.atleast_2d(np.asarray(X, float))
-        guess = None
+        guess, search = None, None
         if self.tau is not None and len(self.tau) == len(X):
             guess = np.where(self.sys.impact_detected(self.x, X), self.L.frame.t[0], self.tau)
-        self.tau, _ = self.L.frame.phase(X, guess)
+            search = ~self.lost | (self.calls % self.search_every == 0)
+        self.calls += 1
+        self.tau, found = self.L.frame.phase(X, guess, iterations=2, search=search)
+        self.lost = ~found
         self.x = X.copy()
         return transverse_law(self.L, self.sys, X, self.tau)
 

@@ -11,7 +11,9 @@ verifier on the true dynamics, saturation included:
 2. chart: z'f* - z_tau' (y - y*) > 0 on the whole ellipsoid (exact: the smallest value of a linear
    function over an ellipsoid), so that tau' > 0 and the phase is well defined inside;
 3. admissible: no boundary point of a section before the last lies past the guard (a state there
-   would strike before its section reaches the guard);
+   would strike before its section reaches the guard); and the phase is unique: the phase search
+   finds each boundary point's own section (sections far apart along the step may cross far
+   from the cycle, inside a long ellipsoid);
 4. jump: the last section (the guard) mapped by the true reset lands in the first section's
    ellipsoid, V+ <= rho(0+), at its boundary points (all of which must be real strikes).
 
@@ -66,7 +68,7 @@ class TransverseFunnel:
         X = np.atleast_2d(np.asarray(X, float))
         V, rho, tau, found = self.evaluate(X)
         fr = self.frame
-        inside = found & (tau >= fr.t[0]) & (tau <= fr.t[-1]) & (V <= rho)
+        inside = found & (tau >= fr.t[0] - 1e-9) & (tau <= fr.t[-1] + 1e-9) & (V <= rho)
         return inside & sys.admissible(X) & (fr.chart_margin(X, np.clip(tau, fr.t[0], fr.t[-1])) > 0)
 
     def control(self, sys: System, X: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -120,6 +122,11 @@ def level_ok(sys: System, L: TransverseLQR, S: np.ndarray, Sdot: np.ndarray, c: 
         dV, taud = _flow_rates(sys, L, S, Sdot, k, xp)
         if np.any(taud <= 0) or np.any(dV > drho[k]):
             return False, f"flow at section {k}"
+        # the phase is unique: a state's own section is the one the phase search finds for it
+        # (sections far apart along the step may cross far from the cycle)
+        tau, found = fr.phase(X[sys.admissible(X)])
+        if not np.all(found) or np.any(np.abs(tau - fr.t[k]) > 1e-6):
+            return False, f"phase at section {k}"
     # the jump: the guard section's boundary through the true reset into the first section
     xp = boundary_points(S[-1], rho[-1], dirs)
     X = fr.x0[-1] + fr.D * (xp @ fr.Pi[-1])
@@ -209,7 +216,7 @@ class TransverseBasin:
         V, rho, tau, found = self.evaluate(X)
         fr = self.core.frame
         tc = np.clip(tau, fr.t[0], fr.t[-1])
-        return (found & (tau >= fr.t[0]) & (tau <= fr.t[-1]) & (V <= rho) & sys.admissible(X)
+        return (found & (tau >= fr.t[0] - 1e-9) & (tau <= fr.t[-1] + 1e-9) & (V <= rho) & sys.admissible(X)
                 & (fr.chart_margin(X, tc) > 0))
 
 

@@ -116,6 +116,10 @@ class System:
         """Whether a zero of the guard at x is a real impact (e.g. not the mid-stance scuff)."""
         return np.ones(np.shape(x)[:-1], dtype=bool)
 
+    #: a vector a with guard_active(x) <=> a'x > 0 where that side is a half-space (a walker's
+    #: swing leg in front), so that planners can ask for real strikes; None: not linear
+    guard_active_normal: np.ndarray | None = None
+
     def reset(self, x: np.ndarray) -> np.ndarray:
         """Collision map x+ = CD(x-), shape (..., n)."""
         raise NotImplementedError

@@ -117,6 +117,8 @@ class CompassGait(System):
         (-0.1759, 0.1759, 3.6236, 1.1332),
     ])
     REGION_MARGIN = np.array([0.2, 0.2, 1.5, 1.5])
+    #: guard_active as a half-space: th_st - th_sw > 0
+    guard_active_normal = np.array([-1.0, 1.0, 0.0, 0.0])
     collocation_defaults = {"knots": 15, "duration_bounds": (0.02, 1.5), "timeout_s": 10.0,
                             "retries": 0, "fallback": False, "major_iterations": 200,
                             "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
