@@ -187,7 +187,7 @@ class Tree:
             [[p.node, p.next_piece, p.next_index, int(p.impact), int(p.stationary)] for p in self.pieces],
             dtype=np.int64).reshape(-1, 5)
         meta = dict(self.meta, format=FORMAT, format_version=FORMAT_VERSION, version=__version__,
-                    system=self.system.name)
+                    system=self.system.name, system_params=self.system.params())
         if self.core is not None:
             arrays["goal_core_S"] = np.asarray(self.core[0], float)
             meta["goal_core_level"] = float(self.core[1])
@@ -229,18 +229,18 @@ def load(path: str | os.PathLike) -> Tree:
         raise TreeFileError(f"{path} has tree format version {meta.get('format_version')}, "
                             f"this lqrtree reads version {FORMAT_VERSION}")
     try:
-        system = get_system(meta["system"])
-        offs = data["offsets"].astype(int)
-        table = data["piece_table"].astype(int)
+        system = _system(meta)
+        offs = _array(data, "offsets", np.integer, (None,))
+        if len(offs) < 2 or offs[0] != 0 or np.any(np.diff(offs) < 1):
+            raise TreeFileError("piece offsets are malformed")
+        table = _array(data, "piece_table", np.integer, (len(offs) - 1, 5))
         n, m = system.n, system.m
         G = int(offs[-1])
         shapes = {"t": (G,), "x0": (G, n), "u0": (G, m), "xd0": (G, n), "S": (G, n, n),
                   "Sdot": (G, n, n), "K": (G, m, n), "rho": (G,)}
         for k, shp in shapes.items():
-            if data[k].shape != shp or not np.all(np.isfinite(data[k])):
-                raise TreeFileError(f"{path}: array {k!r} is malformed")
-        if len(table) != len(offs) - 1 or np.any(np.diff(offs) < 1):
-            raise TreeFileError(f"{path}: piece table is malformed")
+            _array(data, k, np.floating, shp)
+        _check_links(table, np.diff(offs))
         pieces = []
         for i, (node, nxt, nidx, imp, stat) in enumerate(table):
             a, b = offs[i], offs[i + 1]
@@ -249,15 +249,60 @@ def load(path: str | os.PathLike) -> Tree:
         core = None
         if "goal_core_S" in data:
             cS, cl = data["goal_core_S"], meta.get("goal_core_level")
-            if (cS.shape != (offs[1], n, n) or not np.all(np.isfinite(cS))
+            if (cS.shape != (offs[1], n, n) or not np.issubdtype(cS.dtype, np.floating)
+                    or not np.all(np.isfinite(cS)) or isinstance(cl, bool)
                     or not isinstance(cl, (int, float)) or not cl > 0):
-                raise TreeFileError(f"{path}: the goal's core is malformed")
+                raise TreeFileError("the goal's core is malformed")
             core = (cS, float(cl))
     except KeyError as exc:
         raise TreeFileError(f"{path}: missing entry {exc}") from None
-    except ValueError as exc:
-        if isinstance(exc, TreeFileError):
-            raise
+    except ValueError as exc:            # TreeFileError included: name the file
         raise TreeFileError(f"{path}: {exc}") from None
     meta = {k: v for k, v in meta.items() if k not in ("format", "format_version", "goal_core_level")}
     return Tree(system, pieces, meta, core)
+
+
+def _system(meta: dict) -> System:
+    """The model the tree was built on: its registry name with the stored parameters (files
+    written before parameters were stored hold the defaults)."""
+    name, params = meta["system"], meta.get("system_params", {})
+    try:
+        if not isinstance(params, dict):
+            raise ValueError(f"parameters must be a mapping, got {type(params).__name__}")
+        return get_system(name, **params)
+    except (TypeError, ValueError) as exc:
+        raise TreeFileError(f"system {name!r} cannot be rebuilt: {exc}") from None
+
+
+def _array(data: dict, key: str, kind, shape: tuple) -> np.ndarray:
+    """data[key], checked: numeric of ``kind``, of ``shape`` (None: any length) and finite."""
+    a = data[key]
+    if (not np.issubdtype(a.dtype, kind) or a.ndim != len(shape)
+            or any(s is not None and s != d for s, d in zip(shape, a.shape))
+            or not np.all(np.isfinite(a))):
+        raise TreeFileError(f"array {key!r} is malformed (dtype {a.dtype}, shape {a.shape})")
+    return a
+
+
+def _check_links(table: np.ndarray, lengths: np.ndarray) -> None:
+    """Piece links that every query can follow: nodes numbered from the goal (0) in the order
+    they were added, each piece handing over to an existing row of an older node (or of a later
+    piece of its own node), flags 0 or 1.  A link out of the table, or one that loops, would
+    otherwise surface as an IndexError or a wrong time-to-go deep in the policy."""
+    node, nxt, nidx, imp, stat = table.T
+    P = len(table)
+    if node[0] != 0 or np.any(node < 0) or np.any(np.diff(node) < 0) or np.any(np.diff(node) > 1):
+        raise TreeFileError("piece table: nodes must count up from the goal (0) in order")
+    if np.any((imp != 0) & (imp != 1)) or np.any((stat != 0) & (stat != 1)):
+        raise TreeFileError("piece table: impact and stationary flags must be 0 or 1")
+    if np.any(nxt < 0) or np.any(nxt >= P):
+        raise TreeFileError(f"piece table: next_piece out of range 0..{P - 1}")
+    if np.any(nidx < 0) or np.any(nidx >= lengths[nxt]):
+        raise TreeFileError("piece table: next_index beyond the grid of its next piece")
+    branch = node > 0
+    forward = (node[nxt] < node) | ((node[nxt] == node) & (nxt > np.arange(P)))
+    if np.any(branch & ~forward):
+        raise TreeFileError("piece table: a branch piece must hand over to an older node or "
+                            "to a later piece of its own")
+    if np.any(stat[branch] != 0):
+        raise TreeFileError("piece table: only the goal's piece can be stationary")

@@ -75,10 +75,6 @@ def test_foreign_files_fail_cleanly(tmp_path):
     text.write_text("hello")
     with pytest.raises(TreeFileError):
         load(text)
-    pick = tmp_path / "pickle.npz"
-    np.savez(pick, metadata=np.array([{"format": "lqrtree-tree"}], dtype=object))
-    with pytest.raises(TreeFileError):
-        load(pick)          # object arrays need pickle: refused, never executed
     with pytest.raises(TreeFileError, match="no tree file"):
         load(tmp_path / "missing.npz")
 
@@ -110,3 +106,148 @@ def test_save_is_atomic(small_pendulum_tree, tmp_path, monkeypatch):
         tree.save(path)
     assert path.read_bytes() == before                       # the old file is intact
     assert [p.name for p in tmp_path.iterdir()] == ["tree.npz"]  # no temporary left behind
+
+
+# ---- the tree remembers its system ------------------------------------------------------------
+def _custom_trees():
+    """A tree of a non-default model of each kind: a short pendulum build, the cart-pole's goal,
+    and a walker's cycle on a slope with a heavier hip (its periodic TVLQR, a nominal funnel)."""
+    from lqrtree.limit_cycle import cycle_tree, find_limit_cycle, periodic_tvlqr
+    from lqrtree.planner import build, goal_tree
+    from lqrtree.systems.base import Box
+    from lqrtree.systems.cart_pole import CartPole
+    from lqrtree.systems.compass_gait import CompassGait
+    pend = lqrtree.get_system("pendulum", mass=1.3, damping=0.05, torque_limit=2.5, Q=np.diag([5.0, 2.0]),
+                              R=[[9.0]], eval_region=Box(np.array([-2.0, -3.0]), np.array([2.0, 3.0])))
+    yield build(pend, pend.build_options(max_iter=5, seed=1))[0]
+    cp = CartPole(mass_cart=8.0, mass_pole=1.5, length=0.6, force_limit=60.0, Q=np.diag([1.0, 9.0, 0.2, 1.0]),
+                  R=np.array([[0.01]]), sample_region=Box(np.array([-0.5, -3.0, -1.0, -2.0]),
+                                                          np.array([0.5, 3.0, 1.0, 2.0])))
+    yield goal_tree(cp, cp.build_options(verifier="sampling"), np.random.default_rng(0))
+    cg = CompassGait(mass_hip=11.0, mass_leg=4.5, slope=0.01, torque_limit=15.0, Q=np.diag([8.0, 9.0, 1.0, 2.0]))
+    sol, info = periodic_tvlqr(cg, find_limit_cycle(cg))
+    assert info["converged"]
+    yield cycle_tree(cg, sol, np.full(len(sol.t), 0.01))
+
+
+def test_a_non_default_system_survives_the_file(tmp_path):
+    rng = np.random.default_rng(7)
+    for k, tree in enumerate(_custom_trees()):
+        sys_ = tree.system
+        tree.save(tmp_path / f"{k}.npz")
+        back = load(tmp_path / f"{k}.npz")
+        new = back.system
+        assert type(new) is type(sys_) and new.params() == sys_.params()
+        X = sys_.sample_states(sys_.sample_region, rng, 50)
+        U = rng.uniform(sys_.u_min, sys_.u_max, (50, sys_.m))
+        np.testing.assert_array_equal(new.f(X, U), sys_.f(X, U))
+        for a in ("u_min", "u_max", "Q", "R"):
+            np.testing.assert_array_equal(getattr(new, a), getattr(sys_, a))
+        for a in ("sample_region", "eval_region"):
+            r, s = getattr(new, a), getattr(sys_, a)
+            assert type(r) is type(s) and r.contains(X).tolist() == s.contains(X).tolist()
+            np.testing.assert_array_equal(r.low, s.low)
+            np.testing.assert_array_equal(r.high, s.high)
+        before, after = tree.controller(), back.controller()
+        for x in X:
+            before.reset()
+            after.reset()
+            np.testing.assert_array_equal(after(0.0, x), before(0.0, x))
+        # the check can fail: the registry's defaults are a different model at these states
+        default = lqrtree.get_system(sys_.name)
+        assert np.abs(default.f(X, U) - sys_.f(X, U)).max() > 1e-3
+        assert not np.array_equal(default.Q, sys_.Q)
+
+
+def _arrays_and_meta(src):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, json.loads(bytes(arrays["metadata"]).decode())
+
+
+def _write(path, arrays, meta):
+    arrays = dict(arrays, metadata=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+    np.savez(path, **arrays)
+    return path
+
+
+def test_a_file_without_system_parameters_loads_the_defaults(small_pendulum_tree, tmp_path):
+    _, _, d = small_pendulum_tree
+    arrays, meta = _arrays_and_meta(os.path.join(d, "tree.npz"))
+    del meta["system_params"]
+    tree = load(_write(tmp_path / "old.npz", arrays, meta))
+    assert tree.system.params() == lqrtree.get_system("pendulum").params()
+
+
+def _bad_links(table):
+    t = table.copy()
+    t[-1, 1] = len(t)                   # next_piece beyond the table
+    yield t, "next_piece"
+    t = table.copy()
+    t[-1, 1] = -1
+    yield t, "next_piece"
+    t = table.copy()
+    t[-1, 2] = 10 ** 6                  # next_index beyond its next piece's grid
+    yield t, "next_index"
+    t = table.copy()
+    t[-1, 1] = len(t) - 1               # a branch handing over to itself: a loop
+    yield t, "hand over"
+    t = table.copy()
+    t[:, 0] += 1                        # no goal node
+    yield t, "nodes"
+    t = table.copy()
+    t[-1, 3] = 7
+    yield t, "flags"
+
+
+def test_bad_contents_of_a_valid_zip_are_tree_file_errors(small_pendulum_tree, tmp_path):
+    _, _, d = small_pendulum_tree
+    arrays, meta = _arrays_and_meta(os.path.join(d, "tree.npz"))
+    G = len(arrays["rho"])
+    cases = [({"x0": arrays["x0"][:, :1]}, {}, "'x0'"),                    # wrong shape
+             ({"S": arrays["S"][:-1]}, {}, "'S'"),
+             ({"K": arrays["K"].astype(np.float32).astype(str)}, {}, "'K'"),  # strings, not numbers
+             ({"rho": np.where(np.arange(G) == G // 2, np.nan, arrays["rho"])}, {}, "'rho'"),
+             ({"offsets": arrays["offsets"][::-1]}, {}, "offsets"),
+             ({}, {"system": "quadrotor"}, "unknown system 'quadrotor'"),
+             ({}, {"system": ["pendulum"]}, "unknown system"),
+             ({}, {"system_params": {"mass": -1.0}}, "mass must be a positive number"),
+             ({}, {"system_params": {"mass": "heavy"}}, "mass must be a number"),
+             ({}, {"system_params": {"wheels": 4}}, "unknown pendulum parameter"),
+             ({}, {"system_params": [1.0]}, "mapping")]
+    cases += [({"piece_table": t}, {}, needle) for t, needle in _bad_links(arrays["piece_table"])]
+    for k, (arr, met, needle) in enumerate(cases):
+        p = _write(tmp_path / f"bad{k}.npz", dict(arrays, **arr), dict(meta, **met))
+        with pytest.raises(TreeFileError, match=needle):
+            load(p)
+    # the unchanged arrays load: the failures above are the edits'
+    assert load(_write(tmp_path / "good.npz", arrays, meta)).n_nodes > 1
+
+
+class _WritesAFile:
+    """Unpickling this writes a file (a stand-in for any code a pickle can run)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        import pathlib
+        return pathlib.Path.write_text, (pathlib.Path(self.path), "pickle code ran")
+
+
+def test_a_pickled_payload_is_never_run(small_pendulum_tree, tmp_path):
+    import pickle
+    _, _, d = small_pendulum_tree
+    marker = tmp_path / "side_effect"
+    pickle.loads(pickle.dumps(_WritesAFile(marker)))       # the payload is live ...
+    assert marker.exists()
+    marker.unlink()
+    arrays, meta = _arrays_and_meta(os.path.join(d, "tree.npz"))
+    evil = np.empty(1, dtype=object)
+    evil[0] = _WritesAFile(marker)
+    for key in ("extra", "rho"):                            # an extra entry, or in place of one
+        p = tmp_path / f"evil_{key}.npz"
+        np.savez(p, **dict(arrays, **{key: evil}))
+        with pytest.raises(TreeFileError, match="not a readable tree file"):
+            load(p)
+        assert not marker.exists()                          # ... and loading never ran it

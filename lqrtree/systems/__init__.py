@@ -5,26 +5,28 @@ from .base import Box, System
 from .pendulum import Pendulum
 
 
-def _cart_pole() -> System:
+def _cart_pole(**params) -> System:
     from .cart_pole import CartPole
-    return CartPole()
+    return CartPole.from_params(params)
 
 
-def _compass_gait() -> System:
+def _compass_gait(**params) -> System:
     from .compass_gait import CompassGait
-    return CompassGait()
+    return CompassGait.from_params(params)
 
 
-SYSTEMS = {"pendulum": Pendulum, "cart-pole": _cart_pole, "compass-gait": _compass_gait}
+SYSTEMS = {"pendulum": lambda **params: Pendulum.from_params(params), "cart-pole": _cart_pole,
+           "compass-gait": _compass_gait}
 
 
-def get_system(name: str) -> System:
-    """The system registered under ``name`` with its documented defaults (ValueError if unknown)."""
+def get_system(name: str, **params) -> System:
+    """The system registered under ``name``: its documented defaults, with ``params`` (constructor
+    arguments, as :meth:`System.params` writes them) in their place (ValueError if unknown or bad)."""
     try:
         factory = SYSTEMS[name]
-    except KeyError:
+    except (KeyError, TypeError):
         raise ValueError(f"unknown system {name!r} (choose from {', '.join(SYSTEMS)})") from None
-    return factory()
+    return factory(**params)
 
 
 __all__ = ["Box", "System", "Pendulum", "SYSTEMS", "get_system"]

@@ -189,6 +189,51 @@ class System:
     def saturate(self, u: np.ndarray) -> np.ndarray:
         return np.clip(u, self.u_min, self.u_max)
 
+    # ---- parameters (tree files store them) ---------------------------------------------------
+    #: the constructor arguments, each stored under the same attribute name
+    param_names: tuple[str, ...] = ()
+
+    def params(self) -> dict:
+        """JSON-able constructor arguments that rebuild this model (:meth:`from_params`).  A tree
+        file stores them: a loaded tree must run on the model its funnels were verified on, not
+        on the registry's defaults."""
+        return {k: _param_json(getattr(self, k)) for k in self.param_names}
+
+    @classmethod
+    def from_params(cls, params: dict) -> "System":
+        """The model of ``params`` (as :meth:`params` writes them, or plain Python values); a
+        one-line ValueError for unknown names or bad values."""
+        if not isinstance(params, dict):
+            raise ValueError(f"{cls.name} parameters must be a mapping, got {type(params).__name__}")
+        unknown = sorted(set(params) - set(cls.param_names))
+        if unknown:
+            raise ValueError(f"unknown {cls.name} parameter(s) {', '.join(map(str, unknown))} "
+                             f"(known: {', '.join(cls.param_names)})")
+        try:
+            return cls(**{k: _param_value(k, v) for k, v in params.items()})
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"bad {cls.name} parameters: {exc}") from None
+
+    def _check(self, **positive: float) -> None:
+        """Reject a model no tree can be built for (one-line ValueError): non-positive physical
+        constants, non-finite or wrongly shaped limits, weights and regions."""
+        for k, v in positive.items():
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{k} must be a positive number, got {v!r}")
+        n, m = self.n, self.m
+        if self.u_min.shape != (m,) or not np.all(np.isfinite(self.u_min) & (self.u_min < self.u_max)):
+            raise ValueError("the input limits must be finite with u_min < u_max")
+        Q, R = np.asarray(self.Q, float), np.asarray(self.R, float)
+        if Q.shape != (n, n) or not np.all(np.isfinite(Q)) or np.linalg.eigvalsh(0.5 * (Q + Q.T)).min() < 0:
+            raise ValueError(f"Q must be a finite positive semidefinite {n}x{n} matrix")
+        if R.shape != (m, m) or not np.all(np.isfinite(R)) or np.linalg.eigvalsh(0.5 * (R + R.T)).min() <= 0:
+            raise ValueError(f"R must be a finite positive definite {m}x{m} matrix")
+        for name in ("sample_region", "eval_region"):
+            r = getattr(self, name)
+            if not isinstance(r, Box) or np.shape(r.low) != (n,) or np.shape(r.high) != (n,) \
+                    or not np.all(np.isfinite(r.low) & np.isfinite(r.high) & (r.low <= r.high)):
+                raise ValueError(f"{name} must be a finite box of {n} states with low <= high")
+
     def describe(self) -> dict:
         """JSON-able description of the system and its documented defaults."""
         return {
@@ -212,3 +257,53 @@ def _region_json(region: Box):
         out.append({"tube_points": np.asarray(region.points).tolist(),
                     "tube_margin": np.asarray(region.margin).tolist(), "refine": region.refine})
     return out
+
+
+def region_params(region: Box) -> dict:
+    """A region as JSON: a box's corners; a tube adds its curve, margin and refinement."""
+    out = {"low": np.asarray(region.low, float).tolist(), "high": np.asarray(region.high, float).tolist()}
+    if isinstance(region, Tube):
+        out.update(points=np.asarray(region.points, float).tolist(),
+                   margin=np.asarray(region.margin, float).tolist(), refine=int(region.refine))
+    return out
+
+
+def region_from_params(d: dict) -> Box:
+    """The inverse of :func:`region_params` (ValueError for anything else)."""
+    keys = set(d)
+    if keys == {"low", "high"}:
+        return Box(np.asarray(d["low"], float), np.asarray(d["high"], float))
+    if keys == {"low", "high", "points", "margin", "refine"}:
+        P, M = np.asarray(d["points"], float), np.asarray(d["margin"], float)
+        if P.ndim != 2 or len(P) < 2 or M.shape != P.shape[1:] or int(d["refine"]) < 1:
+            raise ValueError("a tube needs at least two points, a margin per state and refine >= 1")
+        return Tube(np.asarray(d["low"], float), np.asarray(d["high"], float), points=P, margin=M,
+                    refine=int(d["refine"]))
+    raise ValueError(f"a region has keys low, high (and points, margin, refine for a tube), got {sorted(keys)}")
+
+
+def _param_json(v):
+    if isinstance(v, Box):
+        return region_params(v)
+    if isinstance(v, np.ndarray):
+        return v.astype(float).tolist()
+    return float(v)
+
+
+def _param_value(name: str, v):
+    """A stored parameter back as the constructor takes it: regions as boxes, matrices as arrays,
+    numbers as finite floats."""
+    if isinstance(v, Box):
+        return v
+    if isinstance(v, dict):
+        return region_from_params(v)
+    if isinstance(v, (list, tuple, np.ndarray)):
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} is not finite")
+        return a
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {v!r}")
+    if not np.isfinite(v):
+        raise ValueError(f"{name} is not finite")
+    return float(v)

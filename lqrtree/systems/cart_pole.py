@@ -75,6 +75,9 @@ class CartPole(System):
                                 guess_input_scale=0.1, retries=0, fallback=False,
                                 alternative_windings=True, closed_loop_nominal=True)
 
+    param_names = ("mass_cart", "mass_pole", "length", "gravity", "force_limit", "Q", "R",
+                   "sample_region", "eval_region")
+
     def __init__(self, mass_cart: float = 10.0, mass_pole: float = 1.0, length: float = 0.5,
                  gravity: float = 9.81, force_limit: float = 100.0,
                  Q: np.ndarray | None = None, R: np.ndarray | None = None,
@@ -92,6 +95,8 @@ class CartPole(System):
         self.eval_region = self.sample_region if eval_region is None else eval_region
         self.x_goal = np.array([0.0, np.pi, 0.0, 0.0])
         self.u_goal = np.array([0.0])
+        self._check(mass_cart=self.mass_cart, mass_pole=self.mass_pole, length=self.length,
+                    gravity=self.gravity, force_limit=self.force_limit)
 
     def f(self, x, u):
         x = np.asarray(x, dtype=float)

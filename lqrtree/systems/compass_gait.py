@@ -130,6 +130,9 @@ class CompassGait(System):
     #: the gait's post-impact state with its velocities pushed (+0.34, +0.06) rad/s (`make demo`)
     demo_x0 = (0.1759, -0.1759, 0.6, 0.8)
 
+    param_names = ("mass_hip", "mass_leg", "a", "b", "gravity", "slope", "torque_limit", "Q", "R",
+                   "sample_region", "eval_region")
+
     def __init__(self, mass_hip: float = 10.0, mass_leg: float = 5.0, a: float = 0.5,
                  b: float = 0.5, gravity: float = 9.8, slope: float = 0.0,
                  torque_limit: float = 20.0, Q: np.ndarray | None = None,
@@ -152,6 +155,10 @@ class CompassGait(System):
         self.x_goal = None
         self.u_goal = None
         self.B_in = np.array([1.0, -1.0])
+        self._check(mass_hip=self.mass_hip, mass_leg=self.mass_leg, a=self.a, b=self.b,
+                    gravity=self.gravity, torque_limit=self.torque_limit)
+        if not (np.isfinite(self.slope) and abs(self.slope) < np.pi / 2):
+            raise ValueError(f"slope must be a number of radians in (-pi/2, pi/2), got {slope!r}")
 
     # ---- continuous dynamics -------------------------------------------------------------
     def _terms(self, x, u):

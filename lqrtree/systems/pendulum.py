@@ -18,18 +18,29 @@ class Pendulum(System):
     input_names = ("tau",)
     demo_x0 = (0.1, 0.0)
 
+    param_names = ("mass", "length", "damping", "gravity", "torque_limit", "Q", "R",
+                   "sample_region", "eval_region")
+
     def __init__(self, mass: float = 1.0, length: float = 0.5, damping: float = 0.1,
-                 gravity: float = 9.81, torque_limit: float = 3.0):
-        self.mass, self.length, self.damping, self.gravity = mass, length, damping, gravity
+                 gravity: float = 9.81, torque_limit: float = 3.0,
+                 Q: np.ndarray | None = None, R: np.ndarray | None = None,
+                 sample_region: Box | None = None, eval_region: Box | None = None):
+        self.mass, self.length, self.damping = float(mass), float(length), float(damping)
+        self.gravity, self.torque_limit = float(gravity), float(torque_limit)
         self.wrap_mask = np.array([True, False])
-        self.u_min = np.array([-torque_limit])
-        self.u_max = np.array([torque_limit])
-        self.Q = np.diag([10.0, 1.0])
-        self.R = np.array([[15.0]])
-        self.sample_region = Box(np.array([-np.pi, -5.0]), np.array([np.pi, 5.0]))
-        self.eval_region = self.sample_region
+        self.u_min = np.array([-self.torque_limit])
+        self.u_max = np.array([self.torque_limit])
+        self.Q = np.diag([10.0, 1.0]) if Q is None else np.asarray(Q, dtype=float)
+        self.R = np.array([[15.0]]) if R is None else np.asarray(R, dtype=float).reshape(1, 1)
+        default_box = Box(np.array([-np.pi, -5.0]), np.array([np.pi, 5.0]))
+        self.sample_region = default_box if sample_region is None else sample_region
+        self.eval_region = self.sample_region if eval_region is None else eval_region
         self.x_goal = np.array([np.pi, 0.0])
         self.u_goal = np.array([0.0])
+        self._check(mass=self.mass, length=self.length, gravity=self.gravity,
+                    torque_limit=self.torque_limit)
+        if not (np.isfinite(self.damping) and self.damping >= 0):
+            raise ValueError(f"damping must be a non-negative number, got {damping!r}")
 
     def draw(self, ax, x):
         tip = self.length * np.array([np.sin(x[0]), -np.cos(x[0])])
