@@ -61,9 +61,14 @@ def test_branch_funnel_simulation_verifier(pendulum, rng):
 
 
 def test_sampling_verifier_rejects_an_unstabilisable_branch(pendulum, rng):
-    # a controller with no authority cannot keep anything in a shrinking end set
+    # a controller with no authority cannot keep anything in a shrinking end set: the verifier
+    # certifies nothing at the branch's start (rho 0, below the planner's floor), while the same
+    # nominal with its TVLQR gains keeps a usable funnel
     sol = _branch(pendulum)
     sol.K[:] = 0.0
+    floor = VerifierOptions().rho_floor
     rho = sampling_rho(pendulum, sol, 1e-3, VerifierOptions(), rng)
     good = sampling_rho(pendulum, _branch(pendulum), 1e-3, VerifierOptions(), rng)
-    assert rho[0] < good[0]
+    assert rho[0] <= floor < 1e3 * floor < good[0]
+    # the funnel the gains earn is no funnel without them: states in it mostly miss the end set
+    assert _end_in_set_rate(pendulum, sol, good, 1e-3, rng) < 0.5

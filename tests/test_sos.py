@@ -81,7 +81,8 @@ def test_goal_rho_agrees_with_drake_region_of_attraction():
     ours = sos.sos_goal_rho(p, p.x_goal, p.u_goal, S, K, VerifierOptions())
     drake = _drake_roa_rho(p, S, K)
     assert ours > 1.0
-    assert abs(ours - drake) <= 0.05 * drake
+    # the same Taylor model and the same V: the two bisections agree to the solvers' precision
+    assert abs(ours - drake) <= 1e-6 * drake
 
 
 def _converged(p, x0, u0, S, K, rho, rng, n=300):
@@ -171,17 +172,17 @@ def test_branch_funnel_not_larger_than_sampling(branch, rng):
     assert rho[0] > 0.1 * samp[0]            # ... and not uselessly small
 
 
-def test_branch_without_feedback_is_smaller_or_rejected(branch, rng):
+def test_branch_without_feedback_is_rejected(branch, rng):
+    # without its gains the nominal cannot be held into a small end set: the program finds V̇
+    # above ρ̇ on the boundary for every level and rejects the branch, where the same nominal
+    # with its TVLQR earns a funnel
     p, sol = branch
     good = sos.sos_rho(p, sol, 1e-3, VerifierOptions(), rng)
+    assert good[0] > 1e-3
     bad = copy.deepcopy(sol)
     bad.K[:] = 0.0
-    try:
-        rho = sos.sos_rho(p, bad, 1e-3, VerifierOptions(), rng)
-    except sos.SosFailure as exc:
-        assert exc.reason
-    else:
-        assert rho[0] < good[0]
+    with pytest.raises(sos.SosFailure, match="Vdot > rhodot"):
+        sos.sos_rho(p, bad, 1e-3, VerifierOptions(), rng)
 
 
 def test_failed_programs_reject_the_branch_with_a_reason(branch, rng, monkeypatch):
@@ -194,18 +195,25 @@ def test_failed_programs_reject_the_branch_with_a_reason(branch, rng, monkeypatc
 
 
 def test_planner_counts_a_failed_sos_branch(monkeypatch):
-    from lqrtree.planner import BuildOptions, extend, goal_tree
+    from lqrtree.planner import BuildOptions, build, extend, goal_tree
     p = Pendulum()
-    opts = BuildOptions(verifier="sos")
+    opts = BuildOptions(verifier="sos", max_iter=4, seed=0)
     tree = goal_tree(p, opts, np.random.default_rng(0))
     fl = tree.flat()
+    calls = []
 
     def boom(*a, **k):
+        calls.append(1)
         raise sos.SosFailure("no level certified (test)")
 
     monkeypatch.setattr(sos, "sos_rho", boom)
-    ext = extend(p, fl["x0"], fl["S"], fl["rho"], np.arange(len(fl["rho"])),
-                 np.array([2.6, 0.5]), 0, opts)
-    assert not ext.success
-    if ext.reason.startswith("verification failed"):
-        assert "SosFailure" in ext.reason
+    # a sample the collocation connects (seeded): the branch reaches the verifier, which rejects it
+    ext = extend(p, fl["x0"], fl["S"], fl["rho"], np.arange(len(fl["rho"])), np.array([2.6, 0.5]), 0, opts)
+    assert not ext.success and calls
+    assert ext.reason == "verification failed (SosFailure: no level certified (test))"
+    # a build counts every such branch as a failed sample, by reason, and grows nothing
+    calls.clear()
+    out, rep = build(p, opts, goal=tree)
+    assert out.n_nodes == 1 and len(calls) >= 1
+    assert rep.failure_reasons.get("verification failed") == len(calls)
+    assert rep.samples_failed == sum(rep.failure_reasons.values()) >= len(calls)
