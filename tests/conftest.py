@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lqrtree.planner import build
-from lqrtree.systems import Pendulum
+from lqrtree.systems import Pendulum, get_system
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +21,14 @@ def small_pendulum_tree(tmp_path_factory):
     d = tmp_path_factory.mktemp("pend_tree")
     tree.save(os.path.join(d, "tree.npz"))
     return tree, rep, str(d)
+
+
+@pytest.fixture(scope="session")
+def walker_goal():
+    """The walker's goal (gait, funnel shape, certified core and basin): about a minute of work,
+    so made once per test process and shared by the walker's modules."""
+    from lqrtree.limit_cycle import goal_cycle
+    return goal_cycle(get_system("compass-gait"), seed=0)
 
 
 @pytest.fixture

@@ -2,6 +2,7 @@
 nominal whose funnel is verified, and a Riccati integration that stays positive definite."""
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
 from lqrtree.control import tvlqr
 from lqrtree.funnel import ellipsoid_samples
@@ -52,9 +53,22 @@ def test_riccati_stays_positive_definite(swing):
 def test_closed_loop_nominal_is_consistent_and_ends_inside_the_parent(cart_pole, swing, rng):
     traj, sols, S_goal, rho_goal = swing
     new, rho_end = consistent_nominal(cart_pole, sols, cart_pole.x_goal, S_goal, rho_goal)
-    sol = new[0]
-    # the grid states are a trajectory of the true dynamics: no drift for the verifier to see
-    np.testing.assert_allclose(sol.xd0, cart_pole.f(sol.x0, sol.u0), atol=1e-9)
+    sol, ref = new[0], sols[0]
+    # the grid states are a trajectory of the true closed loop (saturated TVLQR about the
+    # collocation, nominal and gains linear between grid points): an independent adaptive
+    # integration from the same start passes through them to the RK4 grid's accuracy, ten times
+    # closer than the collocation solution itself lies
+    def closed_loop(t, x):
+        g = int(np.clip(np.searchsorted(ref.t, t, side="right") - 1, 0, len(ref.t) - 2))
+        a = (t - ref.t[g]) / (ref.t[g + 1] - ref.t[g])
+        x0 = (1 - a) * ref.x0[g] + a * ref.x0[g + 1]
+        u0 = (1 - a) * ref.u0[g] + a * ref.u0[g + 1]
+        K = (1 - a) * ref.K[g] + a * ref.K[g + 1]
+        return cart_pole.f(x, cart_pole.saturate(u0 - K @ cart_pole.wrap(x - x0)))
+    out = solve_ivp(closed_loop, (ref.t[0], ref.t[-1]), sol.x0[0], t_eval=ref.t, rtol=1e-10, atol=1e-10,
+                    max_step=ref.t[1] - ref.t[0])
+    err = np.abs(out.y.T - sol.x0).max()
+    assert err < 3e-3 and 10 * err < np.abs(sol.x0 - ref.x0).max()
     np.testing.assert_allclose(sol.x0[0], sols[0].x0[0], atol=1e-12)
     assert 0 < rho_end <= rho_goal
     # every state of the shrunk end set lies in the parent's (the goal's) funnel

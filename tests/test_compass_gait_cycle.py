@@ -1,5 +1,7 @@
 """The compass gait's goal: the limit cycle, its periodic Riccati, and its closed loop — in our
 hybrid simulator and inside pydrake's own Simulator with Drake's CompassGait."""
+import copy
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -44,12 +46,22 @@ def test_limit_cycle_is_a_periodic_walking_gait(walker, cycle):
 
 
 def test_periodic_riccati_converges_to_a_fixed_point(walker, cycle, cycle_controller):
+    # a fixed point of "Riccati backwards over one step, then the jump": an independent adaptive
+    # integration of the Riccati equation (the model's Q, R and Jacobians along the gait) from
+    # J' S(0) J at the strike back to the start returns S(0) itself
     _, sol, info = cycle_controller
     assert info["converged"] and info["iterations"] < GaitOptions().riccati_max_iter
     seg = cycle.trajectory.segments[0]
     J = jump_matrix(walker, seg.x[-1], seg.u[-1], "saltation", u_plus=seg.u[0])
-    S_end = J.T @ sol.S[0] @ J
-    assert np.linalg.norm(S_end - sol.S[-1]) <= 1e-4 * np.linalg.norm(sol.S[-1])
+    Rinv = np.linalg.inv(walker.R)
+
+    def minus_sdot(t, s):
+        S = s.reshape(4, 4)
+        A, B = walker.jacobians(*seg(t))
+        return -(walker.Q - S @ B @ Rinv @ B.T @ S + S @ A + A.T @ S).ravel()
+    out = solve_ivp(minus_sdot, (seg.tf, seg.t0), (J.T @ sol.S[0] @ J).ravel(), rtol=1e-10, atol=1e-10)
+    S0 = out.y[:, -1].reshape(4, 4)
+    assert np.linalg.norm(S0 - sol.S[0]) <= 1e-4 * np.linalg.norm(sol.S[0])
     assert np.all(np.linalg.eigvalsh(sol.S) > 0)
 
 
@@ -158,9 +170,21 @@ def test_controller_inside_drakes_simulator_recovers(walker, cycle, cycle_contro
     assert abs(ours.impacts[0] - steps) < 0.5 and not ours.fallen[0]
 
 
-def test_cycle_success_counts_steps_and_the_funnel(walker, cycle, cycle_controller):
+def test_cycle_success_counts_steps_and_the_funnel(walker, walker_goal):
+    # the goal's own certified core (not an unbounded funnel): 12 steps from the gait end in it
     from lqrtree.limit_cycle import cycle_success
-    tree, sol, _ = cycle_controller
-    roll = _walk(walker, tree, sol.x0[0], 12, cycle.period, 0.0, 2, 0)
-    assert cycle_success(tree, roll).all()               # 12 steps, inside the (unbounded) funnel
+    tree = walker_goal.tree()
+    core_S, c = tree.core
+    sol = tree.pieces[0].sol
+    roll = _walk(walker, tree, sol.x0[0], 12, walker_goal.cycle.period, 0.0, 1, 0)
+    assert cycle_success(tree, roll).all()
     assert not cycle_success(tree, roll, min_steps=13).any()
+    # the same walk with its final state moved off the gait, across the stance-leg velocity:
+    # a quarter of the core's level inside still succeeds, four times it does not
+    k = int(np.argmin(np.einsum("ki,ki->k", roll.x[0, -1] - sol.x0, roll.x[0, -1] - sol.x0)))
+    e = np.array([0.0, 0.0, 0.0, 1.0])
+    e /= np.sqrt(e @ core_S[k] @ e)
+    for scale, ok in ((0.5, True), (2.0, False)):
+        moved = copy.deepcopy(roll)
+        moved.x[0, -1] = roll.x[0, -1] + scale * np.sqrt(c) * e
+        assert cycle_success(tree, moved)[0] == ok, scale

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lqrtree.control import GridSolution
-from lqrtree.limit_cycle import cycle_success, goal_cycle, return_map_ok
+from lqrtree.limit_cycle import cycle_success, return_map_ok
 from lqrtree.funnel import ellipsoid_samples
 from lqrtree.policy import BatchPolicy
 from lqrtree.simulation import simulate
@@ -18,8 +18,8 @@ def walker():
 
 
 @pytest.fixture(scope="module")
-def goal(walker):
-    return goal_cycle(walker, seed=0)
+def goal(walker_goal):
+    return walker_goal
 
 
 def test_region_holds_the_gait_with_specs_margins(walker, goal):

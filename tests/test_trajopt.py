@@ -31,8 +31,9 @@ def test_infeasible_problem_is_reported_not_raised(pendulum):
     # one tenth of a second cannot reverse a 5 rad/s swing with 3 N m
     opts = CollocationOptions(duration_bounds=(0.05, 0.1), fallback=False)
     res = collocate(pendulum, np.array([0.0, 5.0]), pendulum.x_goal, options=opts)
-    assert not res.success
-    assert res.trajectory is None and res.status
+    assert not res.success and res.trajectory is None
+    # the solver ran and said why: infeasible constraints, not "not available" or a time-out
+    assert res.solver == "snopt" and "Infeasible" in res.status, res.status
 
 
 def test_timeout_is_a_failure(pendulum):
