@@ -15,8 +15,8 @@ from lqrtree.cli import main
 PY = [sys.executable, "-m", "lqrtree"]
 
 
-def run(args, **kw):
-    return subprocess.run(PY + args, capture_output=True, text=True, timeout=600, **kw)
+def run(args, timeout=600, **kw):
+    return subprocess.run(PY + args, capture_output=True, text=True, timeout=timeout, **kw)
 
 
 def _one_line_error(res, needle):
@@ -92,13 +92,34 @@ def test_evaluate_json_has_the_spec_keys(small_pendulum_tree):
     assert again["success_fraction"] == out["success_fraction"]        # seeded
 
 
-def test_evaluate_inside_draws_every_state_in_a_funnel(small_pendulum_tree):
-    _, _, d = small_pendulum_tree
+def test_evaluate_inside_draws_every_state_in_a_funnel(small_pendulum_tree, monkeypatch):
+    tree, _, d = small_pendulum_tree
     res = run(["evaluate", d, "--samples", "30", "--seed", "1", "--inside", "--json", "--quiet"])
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    assert out["draw"] == "funnels" and out["in_funnel_fraction"] == 1.0 and out["in_funnel_samples"] == 30
-    assert out["in_funnel_success_fraction"] == out["success_fraction"]
+    assert out["draw"] == "funnels" and out["in_funnel_samples"] == 30
+    # the report's in-funnel figures hold by construction; what the draw promises is checked on
+    # the states it ran: each inside some funnel slice (V <= rho, row by row, not tree.contains),
+    # most of them in branches (not the goal's region alone), and they reach the goal
+    from lqrtree import evaluation
+    seen = []
+    real = evaluation.rollouts
+
+    def spy(tree, X0, **kw):
+        if not kw.get("root_only"):
+            seen.append(np.array(X0))
+        return real(tree, X0, **kw)
+    monkeypatch.setattr(evaluation, "rollouts", spy)
+    rep = evaluation.evaluate(tree, 40, seed=1, inside=True)
+    X = np.concatenate(seen)
+    fl = tree.flat()
+    dx = tree.system.wrap(X[:, None, :] - fl["x0"][None])
+    V = np.einsum("bki,kij,bkj->bk", dx, fl["S"], dx)
+    held = V <= fl["rho"][None]
+    assert len(X) == 40 and held.any(axis=1).all()
+    goal_rows = fl["piece"] == 0
+    assert (~held[:, goal_rows].any(axis=1)).mean() >= 0.5
+    assert rep["success_fraction"] >= 0.97
 
 
 def test_simulate_and_plot_write_pictures(small_pendulum_tree, tmp_path):
@@ -131,11 +152,11 @@ def test_ctrl_c_saves_a_loadable_partial_tree(tmp_path):
     out = tmp_path / "partial"
     proc = subprocess.Popen(PY + ["build", "pendulum", "--out", str(out), "--max-iter", "100000", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # wait until the build has grown past the goal, then interrupt it
+    # wait until the build has started (the goal is checkpointed first), let it grow, interrupt it
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "tree.npz").exists():
         time.sleep(0.2)
-    time.sleep(5)
+    time.sleep(8)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
@@ -143,7 +164,12 @@ def test_ctrl_c_saves_a_loadable_partial_tree(tmp_path):
     tree = load(out)
     rep = json.loads((out / "report.json").read_text())
     assert rep["interrupted"] and not rep["converged"]
-    assert tree.n_nodes == rep["nodes"] >= 1
+    # the saved tree is the work done until Ctrl-C (branches, not the goal alone saved at the
+    # start), the one the report describes, and its funnels still hold their branches' starts
+    assert tree.n_nodes == rep["nodes"] >= 2
+    assert tree.meta["build_report"]["samples"] == rep["samples"] > rep["nodes"]
+    starts = [p.sol.x0[0] for p in tree.pieces if p.node > 0]
+    assert starts and all(tree.contains(x) for x in starts)
 
 
 def test_limit_cycle_bad_options(tmp_path):
@@ -152,12 +178,63 @@ def test_limit_cycle_bad_options(tmp_path):
     _one_line_error(run(["limit-cycle", "--out", str(tmp_path), "--jump", "magic"]), "magic")
 
 
+def _tree_arrays(path):
+    with np.load(os.path.join(path, "tree.npz"), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files if k != "metadata"}
+
+
 def test_build_with_two_workers_is_reproducible(tmp_path):
     trees = []
-    for k in range(2):
+    for k, seed in enumerate((2, 2, 3)):
         out = tmp_path / f"w{k}"
-        res = run(["build", "pendulum", "--out", str(out), "--max-iter", "6", "--seed", "2", "--workers", "2", "--quiet"])
+        res = run(["build", "pendulum", "--out", str(out), "--max-iter", "6", "--seed", str(seed),
+                   "--workers", "2", "--quiet"])
         assert res.returncode == 0, res.stderr
-        trees.append(load(out).flat())
-    assert len(trees[0]["rho"]) == len(trees[1]["rho"])
-    np.testing.assert_array_equal(trees[0]["x0"], trees[1]["x0"])
+        trees.append(_tree_arrays(out))
+    a, b, c = trees
+    assert len(a["piece_table"]) >= 2 and set(a) == set(b)         # more than the goal
+    for k in a:                                                       # every array of the file
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert a["x0"].shape != c["x0"].shape or not np.array_equal(a["x0"], c["x0"])   # the seed matters
+
+
+def test_checkpoints_load_and_match_their_reports(tmp_path):
+    # every checkpoint the build hands out is a loadable tree file whose nodes and report agree
+    from lqrtree.planner import build
+    from lqrtree.systems import Pendulum
+    seen = []
+
+    def checkpoint(tree, rep):
+        path = tmp_path / f"ck{len(seen)}.npz"
+        tree.save(path)
+        seen.append((path, json.loads(json.dumps(rep.to_json()))))
+
+    sys_ = Pendulum()
+    tree, rep = build(sys_, sys_.build_options(max_iter=6, seed=5), checkpoint=checkpoint,
+                      checkpoint_every_s=0.0)
+    assert len(seen) >= 3
+    nodes = []
+    for path, r in seen:
+        back = load(path)
+        assert back.n_nodes == r["nodes"] and back.meta["build_report"] == r
+        nodes.append(r["nodes"])
+    assert nodes[0] == 1 and nodes == sorted(nodes) and nodes[-1] == rep.nodes == tree.n_nodes >= 2
+    last = load(seen[-1][0]).flat()
+    for k in ("x0", "S", "K", "rho", "tgo"):
+        np.testing.assert_array_equal(last[k], tree.flat()[k])
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_time_limit_ends_a_build(tmp_path, workers):
+    out = tmp_path / "tl"
+    t0 = time.perf_counter()
+    res = run(["build", "pendulum", "--out", str(out), "--max-iter", "100000", "--time-limit", "4",
+               "--workers", str(workers), "--quiet"], timeout=180)   # without the limit: hours
+    wall = time.perf_counter() - t0
+    assert res.returncode == 0, res.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert not rep["converged"] and not rep.get("interrupted")
+    # stopped by the limit, not by convergence or the sample cap: after it, and within the
+    # extensions in flight (a worker's collocation is not cut short; 2 cores shared by the suite)
+    assert 4.0 <= rep["wall_time_s"] <= 60.0 and wall < 120.0
+    assert 1 <= rep["samples"] < 100000 and load(out).n_nodes == rep["nodes"]
