@@ -67,10 +67,35 @@ def test_tree_beats_root_only(small_pendulum_tree):
     assert res["in_funnel_success_fraction"] >= 0.98
 
 
+def _all_arrays(tree):
+    fl = tree.flat()
+    table = np.array([[p.node, p.next_piece, p.next_index, p.impact, p.stationary] for p in tree.pieces])
+    return dict({k: v for k, v in fl.items()}, piece_table=table)
+
+
+def _assert_same(a, b):
+    fa, fb = _all_arrays(a), _all_arrays(b)
+    assert set(fa) == set(fb)
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+
+
 def test_same_seed_same_tree(pendulum):
     a, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
     b, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
-    fa, fb = a.flat(), b.flat()
-    assert len(a.pieces) == len(b.pieces) > 1
-    for k in ("x0", "S", "rho"):
-        np.testing.assert_array_equal(fa[k], fb[k])
+    c, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=12))
+    assert a.n_nodes >= 2
+    _assert_same(a, b)                                  # every array, bit for bit
+    fa, fc = a.flat(), c.flat()
+    assert fa["x0"].shape != fc["x0"].shape or not np.array_equal(fa["x0"], fc["x0"])
+
+
+def test_same_seed_same_cart_pole_tree():
+    # beyond the pendulum: the cart-pole's falsifying build (rollouts of the whole tree, the
+    # other winding tried) is as reproducible
+    from lqrtree.systems import get_system
+    cp = get_system("cart-pole")
+    a, ra = build(cp, cp.build_options(max_iter=3, max_samples=6, seed=4))
+    b, rb = build(cp, cp.build_options(max_iter=3, max_samples=6, seed=4))
+    assert a.n_nodes >= 2 and ra.samples == rb.samples
+    _assert_same(a, b)
