@@ -26,8 +26,9 @@ demo: setup
 	$(BIN)/lqrtree simulate $(OUT)/$(SYSTEM) --x0 $$($(BIN)/python -c "import lqrtree.systems as s; print(','.join(map(str, s.get_system('$(SYSTEM)').demo_x0)))") \
 		--noise 0.05 --plot $(OUT)/$(SYSTEM)/simulate.png --animate $(OUT)/$(SYSTEM)/simulate.gif
 
+# two test processes (CI has two cores), whole files each: a module's fixtures are made once
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile
 
 clean:
 	rm -rf $(OUT)

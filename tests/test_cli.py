@@ -238,3 +238,18 @@ def test_time_limit_ends_a_build(tmp_path, workers):
     # extensions in flight (a worker's collocation is not cut short; 2 cores shared by the suite)
     assert 4.0 <= rep["wall_time_s"] <= 60.0 and wall < 120.0
     assert 1 <= rep["samples"] < 100000 and load(out).n_nodes == rep["nodes"]
+
+
+def test_sos_tree_keeps_its_promise_under_the_real_policy(tmp_path):
+    # --verifier sos end to end: a built tree, its policy from states drawn in its funnels (most
+    # in branches, where the goal's controller alone fails)
+    out = tmp_path / "sos"
+    res = run(["build", "pendulum", "--out", str(out), "--verifier", "sos", "--max-iter", "5", "--seed", "2",
+               "--quiet"])
+    assert res.returncode == 0, res.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["verifier"] == "sos" and rep["nodes"] >= 2
+    res = run(["evaluate", str(out), "--samples", "100", "--seed", "3", "--inside", "--json", "--quiet"])
+    assert res.returncode == 0, res.stderr
+    ev = json.loads(res.stdout)
+    assert ev["success_fraction"] >= 0.99 and ev["root_only_success_fraction"] < 0.9
