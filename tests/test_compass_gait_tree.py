@@ -263,3 +263,18 @@ def test_sos_certifies_the_cycles_return_map_at_the_core_level(walker, goal):
     Z = Z - np.outer(Z @ a, np.linalg.solve(S[0], a)) / (a @ np.linalg.solve(S[0], a))
     d = return_map(walker, sol, x0 + Z) - x0
     assert np.einsum("bi,ij,bj->b", d, S[0], d).max() <= gam
+
+
+def test_impact_check_rejects_a_funnel_too_large_for_the_strike(small_tree, walker):
+    """A branch's piece that ends at a heel strike: its verified funnel, run through the real
+    impact (states just before the strike, the reset map, the controller's own strike handling),
+    lands in the next piece's funnel; the same piece claiming three times its level does not."""
+    from lqrtree.verification import impact_window_ok
+    tree, _ = small_tree
+    pre = [p for p in tree.pieces if p.impact and p.node > 0]
+    assert pre, "the small tree has no branch through a strike"
+    A = pre[0]
+    B = tree.pieces[A.next_piece]
+    vo = VerifierOptions()
+    assert impact_window_ok(walker, A.sol, A.rho, B.sol, B.rho, vo, np.random.default_rng(0))
+    assert not impact_window_ok(walker, A.sol, 3.0 * A.rho, B.sol, B.rho, vo, np.random.default_rng(0))
