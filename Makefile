@@ -26,9 +26,9 @@ demo: setup
 	$(BIN)/lqrtree simulate $(OUT)/$(SYSTEM) --x0 $$($(BIN)/python -c "import lqrtree.systems as s; print(','.join(map(str, s.get_system('$(SYSTEM)').demo_x0)))") \
 		--noise 0.05 --plot $(OUT)/$(SYSTEM)/simulate.png --animate $(OUT)/$(SYSTEM)/simulate.gif
 
-# two test processes (CI has two cores), whole files each: a module's fixtures are made once
+# two test processes (CI has two cores); tests/conftest.py groups them by module
 test: setup
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 clean:
 	rm -rf $(OUT)

@@ -175,7 +175,9 @@ class Tree:
 
     # ---- files ------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
-        """Write plain arrays plus JSON metadata, atomically (temporary file, then rename)."""
+        """Write plain arrays plus JSON metadata, atomically (temporary file, then rename).  The
+        metadata names the system and holds its constructor parameters (:meth:`System.params`):
+        :func:`load` rebuilds the model the funnels were verified on, not the defaults."""
         path = os.fspath(path)
         if os.path.isdir(path):
             path = os.path.join(path, "tree.npz")

@@ -7,6 +7,19 @@ from lqrtree.planner import build
 from lqrtree.systems import Pendulum, get_system
 
 
+#: the modules that share the walker's goal (a session fixture)
+_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``make test`` (pytest-xdist, ``--dist loadgroup``) each module runs whole in one test
+    process, so its module fixtures are made once, and the walker's modules in the same one, so
+    that its goal is too."""
+    for item in items:
+        mod = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group("walker" if mod in _WALKER_MODULES else mod))
+
+
 @pytest.fixture(scope="session")
 def pendulum():
     return Pendulum()

@@ -10,6 +10,9 @@ class Pendulum(System):
     """x = [theta, thetadot], theta = 0 hanging down; goal upright (theta = pi).
 
     ml^2 thetaddot = u - b thetadot - m g l sin(theta)   (as pydrake's PendulumPlant).
+
+    Q, R default diag(10, 1) and [[15]]; sample_region and eval_region default the box
+    [-pi, pi] x [-5, 5] (theta wrapped).
     """
 
     name = "pendulum"
