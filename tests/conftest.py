@@ -4,7 +4,20 @@ import numpy as np
 import pytest
 
 from lqrtree.planner import build
-from lqrtree.systems import Pendulum
+from lqrtree.systems import Pendulum, get_system
+
+
+#: the modules that share the walker's goal (a session fixture)
+_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``make test`` (pytest-xdist, ``--dist loadgroup``) each module runs whole in one test
+    process, so its module fixtures are made once, and the walker's modules in the same one, so
+    that its goal is too."""
+    for item in items:
+        mod = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group("walker" if mod in _WALKER_MODULES else mod))
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +34,14 @@ def small_pendulum_tree(tmp_path_factory):
     d = tmp_path_factory.mktemp("pend_tree")
     tree.save(os.path.join(d, "tree.npz"))
     return tree, rep, str(d)
+
+
+@pytest.fixture(scope="session")
+def walker_goal():
+    """The walker's goal (gait, funnel shape, certified core and basin): about a minute of work,
+    so made once per test process and shared by the walker's modules."""
+    from lqrtree.limit_cycle import goal_cycle
+    return goal_cycle(get_system("compass-gait"), seed=0)
 
 
 @pytest.fixture

@@ -338,6 +338,12 @@ def basin_info(b: TransverseBasin) -> dict:
 
 def basin_from_arrays(data: dict, info: dict) -> TransverseBasin:
     """The inverse of :func:`basin_arrays` (shapes checked against the frame's grid)."""
+    G, n = np.shape(data["tv_x0"]) if np.ndim(data["tv_x0"]) == 2 else (0, 0)
+    frame_shapes = {"t": (G,), "x0": (G, n), "xd0": (G, n), "D": (n,), "z": (G, n), "zd": (G, n), "w": (n,)}
+    for k, shp in frame_shapes.items():
+        a = data[f"tv_{k}"]
+        if G < 2 or a.shape != shp or not np.issubdtype(a.dtype, np.floating) or not np.all(np.isfinite(a)):
+            raise ValueError(f"array 'tv_{k}' is malformed")
     fr = TransverseFrame(*(np.asarray(data[f"tv_{k}"], float) for k in _ARRAYS), info.get("frame", {}))
     G, n = fr.x0.shape
     p = n - 1
