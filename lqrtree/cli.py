@@ -98,6 +98,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop after this many consecutive covered-or-failed samples (default 500)")
     b.add_argument("--workers", type=_positive_int("--workers"), default=1,
                    help="worker processes for extensions (default 1)")
+    b.add_argument("--executor", choices=["processes", "ray"], default=None,
+                   help="where the workers run: local processes (default) or Ray tasks "
+                        "(pip install 'lqrtree[cluster]'; LQRTREE_RAY=1 is an alias)")
+    b.add_argument("--address", default=None, metavar="ADDR",
+                   help="the Ray cluster to run on (default: RAY_ADDRESS, else a local Ray)")
+    b.add_argument("--resume", action="store_true",
+                   help="continue the build checkpointed in DIR (same seed, options and workers)")
     b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None, metavar="S",
                    help="stop after S seconds of wall time even if not converged (default: none)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -163,14 +170,28 @@ def _writable_file(path: str, ext: str, what: str) -> None:
 
 def _atomic_json(path: str, obj: dict) -> None:
     tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
+    with open(tmp, "w") as fh:           # open() gives the umask's permissions
         json.dump(obj, fh, indent=2)
         fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
 
 
+def _checkpoint_interval() -> float:
+    text = os.environ.get("LQRTREE_CHECKPOINT_S", "30")
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not math.isfinite(v) or v < 0:
+        raise UserError(f"LQRTREE_CHECKPOINT_S must be a number of seconds >= 0, got {text!r}")
+    return v
+
+
 def cmd_build(a) -> int:
-    from .planner import BuildOptions, build
+    from .checkpoint import CheckpointError, read_checkpoint, write_checkpoint
+    from .planner import build
     from .systems import get_system
     from .progress import BuildProgress
     sys_ = get_system(a.system)
@@ -183,14 +204,22 @@ def cmd_build(a) -> int:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
     opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
                               time_limit_s=a.time_limit)
+    every_s = _checkpoint_interval()
+    resume = None
+    if a.resume:
+        try:
+            resume = read_checkpoint(out, sys_, opts)
+        except CheckpointError as exc:
+            raise UserError(f"--resume: {exc}") from None
 
-    def save(tree, rep):
-        tree.save(os.path.join(out, "tree.npz"))
+    def save(tree, rep, state):
+        write_checkpoint(out, tree, opts, state)
         _atomic_json(os.path.join(out, "report.json"), rep.to_json())
 
     bar = BuildProgress(a.max_iter, disable=a.quiet)
     try:
-        tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save)
+        tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save, checkpoint_every_s=every_s,
+                          resume=resume, executor=a.executor, address=a.address)
     except (NotImplementedError, RuntimeError) as exc:    # e.g. no gait, or no certified cycle funnel
         raise UserError(str(exc).splitlines()[0]) from None
     finally:

@@ -5,6 +5,10 @@ MAXITER consecutive samples that were covered or failed.
 Each extension is a pure function of (tree snapshot, sample, seed) — :func:`extend` — so that a
 batch of them can be mapped over worker processes; the results are then added in sample order,
 which keeps a build reproducible for a given seed and number of workers.
+
+When to stop is a value passed in (:class:`lqrtree.stopping.StopCondition`), handed to every
+extension and from there to every solve, in a worker or not; what a build needs besides its tree to
+go on where it stopped is another (:class:`BuildState`, written with each checkpoint).
 """
 from __future__ import annotations
 
@@ -12,27 +16,18 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field, asdict
+from dataclasses import dataclass, field, asdict, fields
 
 import numpy as np
 
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
+from .stopping import NEVER, StopCondition
 from .systems import System, get_system
 from .trajectory import Segment, Trajectory
 from .trajopt import CollocationOptions, collocate
 from .tree import Piece, Tree
 from . import verification as ver
-
-
-#: set by the first Ctrl-C of a build: solves end early and the build stops with its tree
-_STOP = threading.Event()
-#: perf_counter time at which the running build's --time-limit ends its solves (in process)
-_DEADLINE = [float("inf")]
-
-
-def _stopping() -> bool:
-    return _STOP.is_set() or time.perf_counter() > _DEADLINE[0]
 
 
 @dataclass
@@ -86,19 +81,19 @@ class Extension:
 
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
-                  rng: np.random.Generator) -> np.ndarray:
+                  rng: np.random.Generator, stop: StopCondition = NEVER) -> np.ndarray:
     if opts.verifier == "sampling":
-        return ver.sampling_rho(sys, sol, rho_final, opts.verifier_options, rng)
+        return ver.sampling_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
     if opts.verifier == "simulation":
         if _falsifies(sys, opts):
             # falsified later by the samples it holds (see BuildOptions.tree_falsification)
             rho = np.full(len(sol.t), opts.verifier_options.sim_rho_init)
             rho[-1] = rho_final
             return rho
-        return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng)
+        return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
     if opts.verifier == "sos":
         from .sos import sos_rho
-        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng, abort=_stopping)
+        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng, abort=stop)
     raise ValueError(f"unknown verifier {opts.verifier!r}")
 
 
@@ -186,14 +181,16 @@ def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray
 
 
 def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np.ndarray,
-           x_s: np.ndarray, seed, opts: BuildOptions, links: dict | None = None) -> Extension:
+           x_s: np.ndarray, seed, opts: BuildOptions, links: dict | None = None,
+           stop: StopCondition = NEVER) -> Extension:
     """Try to connect sample ``x_s`` to the tree given by its rows (x0, S, rho) — a snapshot.
 
     Returns the new branch (TVLQR grid and verified rho) ending at the nearest row, or the
-    reason it failed.  Never raises for planning failures.
+    reason it failed.  Never raises for planning failures.  Every solve ends once ``stop``
+    holds (the result is then a failure, which the build discards).
     """
     if links is not None:
-        return _extend_hybrid(sys, x0, S, rho, rows, x_s, seed, opts, links)
+        return _extend_hybrid(sys, x0, S, rho, rows, x_s, seed, opts, links, stop)
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - x0)
@@ -202,12 +199,12 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     target = x0[j]
     start = target + sys.wrap(x_s - target)
     t = time.perf_counter()
-    res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=_stopping)
+    res = collocate(sys, start, target, options=opts.collocation, rng=rng, abort=stop)
     if not res.success and opts.collocation.alternative_windings:
         for alt in alternative_starts(sys, start, target):
-            if _stopping():
+            if stop():
                 break
-            res = collocate(sys, alt, target, options=opts.collocation, rng=rng, abort=_stopping)
+            res = collocate(sys, alt, target, options=opts.collocation, rng=rng, abort=stop)
             if res.success:
                 break
     tm["trajopt"] = time.perf_counter() - t
@@ -225,7 +222,7 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     try:
-        r = verify_branch(sys, sols[0], rho_end, opts, rng)
+        r = verify_branch(sys, sols[0], rho_end, opts, rng, stop)
     except Exception as exc:  # a numerically failed program rejects the branch, not the build
         tm["verify"] = time.perf_counter() - t
         return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
@@ -295,7 +292,8 @@ def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
     return Trajectory(segs)
 
 
-def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions, links) -> Extension:
+def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions, links,
+                   stop: StopCondition = NEVER) -> Extension:
     """A walker's extension: nearest row by V / rho, a target ``opts.leads_s`` ahead of it along the
     tree (the first lead whose collocation succeeds), hybrid collocation through the impacts on
     the way (none or one; impact time free), the tree's motion as the first guess, TVLQR with the
@@ -315,8 +313,8 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
         tried.add(target)
         guess = _tree_guess(sys, links, path, x_s)
         res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
-                        rng=rng, guess=guess, abort=_stopping)
-        if res.success or _stopping():
+                        rng=rng, guess=guess, abort=stop)
+        if res.success or stop():
             break
     tm["trajopt"] = time.perf_counter() - t
     if res is None:
@@ -330,14 +328,14 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     vo = opts.verifier_options
     try:
         rhos = [None] * len(sols)
-        rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng)
+        rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng, stop)
         for i in range(len(sols) - 2, -1, -1):
             if not rhos[i + 1][0] > vo.rho_floor:
                 break
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
                                      (vo.rho_floor, 1e3 * float(rhos[i + 1][0])),
-                                     piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng),
-                                     sos_jump=opts.verifier == "sos")
+                                     piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng, stop),
+                                     sos_jump=opts.verifier == "sos", stop=stop)
     except Exception as exc:
         tm["verify"] = time.perf_counter() - t
         return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
@@ -369,56 +367,114 @@ class BuildReport:
         return asdict(self)
 
 
+@dataclass
+class BuildState:
+    """What a build needs besides its tree to go on exactly where it stopped: the sampler's random
+    state, the run of consecutive covered-or-failed samples, the report's counters and (tree
+    falsification) the drawn samples not yet used.  Taken between batches, so that a build
+    resumed from it draws the same samples with the same seeds as one that never stopped.
+    JSON-able: it is written beside tree.npz with every checkpoint."""
+
+    rng_state: dict
+    streak: int
+    report: dict
+    queue: list = field(default_factory=list)    #: [x, held, reached] per drawn sample
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "BuildState":
+        return cls(d["rng_state"], int(d["streak"]), dict(d["report"]), list(d.get("queue", [])))
+
+
+#: the report's counters of drawn samples (what a cut-short batch takes back)
+_COUNTS = ("samples", "samples_inside", "samples_failed", "samples_falsified")
+
+
+def _counts(rep: BuildReport) -> dict:
+    return {**{k: getattr(rep, k) for k in _COUNTS}, "failure_reasons": dict(rep.failure_reasons)}
+
+
+def _report_from(d: dict) -> BuildReport:
+    names = {f.name for f in fields(BuildReport)}
+    rep = BuildReport(**{k: v for k, v in d.items() if k in names})
+    rep.converged = rep.interrupted = False
+    return rep
+
+
 def build(system: System | str, opts: BuildOptions | None = None, *, progress=None,
-          checkpoint=None, checkpoint_every_s: float = 30.0, goal: Tree | None = None) -> tuple[Tree, BuildReport]:
-    """Grow a tree (Alg. 2).  ``progress(report)`` is called after each sample;
-    ``checkpoint(tree, report)`` now and then and at the end.  Ctrl-C stops cleanly: the partial
-    tree and its report are returned with ``interrupted=True``.  ``goal``: a tree holding only
-    the goal, as :func:`goal_tree` makes it, to grow from instead of making one (a walker's goal
-    takes about two minutes)."""
+          checkpoint=None, checkpoint_every_s: float = 30.0, goal: Tree | None = None,
+          resume: tuple[Tree, BuildState] | None = None, stop: StopCondition | None = None,
+          executor: str | None = None, address: str | None = None) -> tuple[Tree, BuildReport]:
+    """Grow a tree (Alg. 2).  ``progress(report, streak, max_iter)`` is called after each batch;
+    ``checkpoint(tree, report, state)`` now and then and at the end, with the
+    :class:`BuildState` to resume from.  Ctrl-C stops cleanly: the partial tree and its report
+    are returned with ``interrupted=True``.  ``goal``: a tree holding only the goal, as
+    :func:`goal_tree` makes it, to grow from instead of making one (a walker's goal takes about
+    two minutes).  ``resume``: a checkpoint's (tree, state) to go on from.  ``stop``: when to
+    end (default: ``opts.time_limit_s`` from now, or the first Ctrl-C); on a resumed build the
+    time limit counts from the resume, and the report's ``wall_time_s`` adds up all runs.
+    ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`)."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
     if opts.verifier not in ver.VERIFIERS:
         raise ValueError(f"unknown verifier {opts.verifier!r} (choose from {', '.join(ver.VERIFIERS)})")
-    t_start = time.perf_counter()
-    rep = BuildReport(sys.name, opts.verifier, opts.seed)
+    stop = stop or StopCondition.after(opts.time_limit_s)
     rng = np.random.default_rng(opts.seed)
-    tv = time.perf_counter()
-    if goal is not None:
-        tree = goal.copy()
+    queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
+    if resume is not None:
+        tree, state = resume[0].copy(), resume[1]
+        rep = _report_from(state.report)
+        rng.bit_generator.state = state.rng_state
+        streak = state.streak
+        queue.extend((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
+        t_start = time.perf_counter() - rep.wall_time_s
     else:
-        tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
-    rep.time_breakdown_s["verify"] += time.perf_counter() - tv
+        t_start = time.perf_counter()
+        rep = BuildReport(sys.name, opts.verifier, opts.seed)
+        tv = time.perf_counter()
+        if goal is not None:
+            tree = goal.copy()
+        else:
+            tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
+        rep.time_breakdown_s["verify"] += time.perf_counter() - tv
+        streak = 0
     tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
     falsify = _falsifies(sys, opts)
     if falsify:
         tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
-    streak = 0
-    if checkpoint is not None:          # the goal alone is already a usable tree
+
+    def save():
         _finish(rep, t_start)
         tree.meta["build_report"] = rep.to_json()
-        checkpoint(tree, rep)
+        state = BuildState(rng.bit_generator.state, streak, rep.to_json(),
+                           [[x.tolist(), bool(h), bool(r)] for x, h, r in queue])
+        checkpoint(tree, rep, state)
+
+    if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
+        save()
     last_ck = time.perf_counter()
     from .parallel import make_executor
-    pool = make_executor(opts.workers)
-    _STOP.clear()
-    _DEADLINE[0] = t_start + opts.time_limit_s if opts.time_limit_s is not None else float("inf")
+    pool = make_executor(opts.workers, executor, address)
     previous = None
-    queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
-    if threading.current_thread() is threading.main_thread():
+    if threading.current_thread() is threading.main_thread() and stop.interrupt is not None:
         def on_sigint(signum, frame):
-            if _STOP.is_set():           # a second Ctrl-C: stop right now
+            if stop.interrupted:         # a second Ctrl-C: stop right now
                 raise KeyboardInterrupt
-            _STOP.set()
+            stop.interrupt.set()
         previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
-               and not _stopping()):
+               and not stop()):
             batch = []
             if falsify and not queue:
                 t = time.perf_counter()
                 queue.extend(_falsification_block(tree, sys, rng, opts.falsify_block))
                 rep.time_breakdown_s["verify"] += time.perf_counter() - t
+            # where a cut-short batch takes the build back to, so that a resume draws it again
+            # (the exclusions it made are made again, to no further effect)
+            mark = (rng.bit_generator.state, streak, _counts(rep), list(queue))
             while len(batch) < opts.workers and rep.samples < opts.max_samples:
                 if falsify:
                     if not queue:
@@ -448,10 +504,17 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             if not batch:
                 continue
             snap = _snapshot(tree)
-            links = snap[4:]             # only walkers' snapshots carry the tree's links
-            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, *links) for x_s, sd in batch])
-            if _stopping():
-                break                    # interrupted or out of time: a cut-short batch does not count
+            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
+            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
+                               stop=stop)
+            if results is None or stop():
+                # interrupted or out of time: a cut-short batch does not count
+                rng.bit_generator.state, streak, counts, pending = mark
+                for k, v in counts.items():
+                    setattr(rep, k, v)
+                queue.clear()
+                queue.extend(pending)
+                break
             for (x_s, _), ext in zip(batch, results):
                 for k, v in ext.timings.items():
                     rep.time_breakdown_s[k] += v
@@ -472,27 +535,24 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             if progress is not None:
                 progress(rep, streak, opts.max_iter)
             if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
-                _finish(rep, t_start)
-                tree.meta["build_report"] = rep.to_json()
-                checkpoint(tree, rep)
+                save()
                 last_ck = time.perf_counter()
         rep.converged = streak >= opts.max_iter
     except KeyboardInterrupt:
         rep.interrupted = True
     finally:
-        _DEADLINE[0] = float("inf")
         pool.close()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
-    if _STOP.is_set():
+    if stop.interrupted:
         rep.interrupted = True
         rep.converged = False
-        _STOP.clear()
     rep.nodes = tree.n_nodes
-    _finish(rep, t_start)
-    tree.meta["build_report"] = rep.to_json()
     if checkpoint is not None:
-        checkpoint(tree, rep)
+        save()
+    else:
+        _finish(rep, t_start)
+        tree.meta["build_report"] = rep.to_json()
     return tree, rep
 
 

@@ -141,7 +141,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
 
     ``x_start``/``x_end`` may be None (free).  Failures (infeasible, timed out, solver error) come
     back as ``success=False``, never as exceptions.  ``abort()`` returning True ends a solve early
-    (an interrupted build).
+    (a build's :class:`lqrtree.stopping.StopCondition`: out of time or interrupted).
     """
     opt = options or CollocationOptions()
     rng = rng or np.random.default_rng(0)

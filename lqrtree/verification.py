@@ -17,6 +17,7 @@ import numpy as np
 
 from .control import GridSolution
 from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_directions
+from .stopping import NEVER, StopCondition
 from .systems.base import System
 
 VERIFIERS = ("sampling", "simulation", "sos")
@@ -64,15 +65,17 @@ def _vdot_at(sys: System, sol: GridSolution, k: int, pts: np.ndarray) -> np.ndar
 
 
 def sampling_rho(sys: System, sol: GridSolution, rho_final: float, opt: VerifierOptions,
-                 rng: np.random.Generator) -> np.ndarray:
+                 rng: np.random.Generator, stop: StopCondition = NEVER) -> np.ndarray:
     """Largest piecewise-linear rho (backwards, interval by interval) with
-    V̇ <= ρ̇ at sampled boundary points of both ends of every grid interval."""
+    V̇ <= ρ̇ at sampled boundary points of both ends of every grid interval.  Raises
+    :class:`lqrtree.stopping.Stopped` between intervals once ``stop`` holds."""
     G = len(sol.t)
     dirs = unit_directions(sys.n, opt.directions, rng)
     unit = boundary_points(sol.S, 1.0, dirs)            # (G, k, n) points with V = 1
     rho = np.empty(G)
     rho[-1] = rho_final
     for k in range(G - 2, -1, -1):
+        stop.check()
         h = sol.t[k + 1] - sol.t[k]
         r1 = rho[k + 1]
         if r1 <= 0:
@@ -164,13 +167,15 @@ def _rollout_branch(sys: System, sol: GridSolution, X: np.ndarray, k0: np.ndarra
 
 
 def simulation_rho(sys: System, sol: GridSolution, rho_final: float, opt: VerifierOptions,
-                   rng: np.random.Generator) -> np.ndarray:
+                   rng: np.random.Generator, stop: StopCondition = NEVER) -> np.ndarray:
     """Reist & Tedrake: shrink a large funnel until a whole round of rollouts from inside it ends
-    inside the end set."""
+    inside the end set.  Raises :class:`lqrtree.stopping.Stopped` between rounds once ``stop``
+    holds."""
     G = len(sol.t)
     rho = np.full(G, opt.sim_rho_init)
     rho[-1] = rho_final
     for _ in range(opt.sim_rounds):
+        stop.check()
         k0 = rng.integers(0, G - 1, size=opt.sim_samples)
         X = np.empty((opt.sim_samples, sys.n))
         for i, k in enumerate(k0):
@@ -293,20 +298,22 @@ def sos_jump_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution,
 
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
                opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
-               piece_rho=None, sos_jump: bool = False) -> np.ndarray:
+               piece_rho=None, sos_jump: bool = False, stop: StopCondition = NEVER) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
     found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
     the planner passes the build's verifier), passes the impact check into B's funnel.
     ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized).
     ``sos_jump``: the SoS jump condition (:func:`sos_jump_ok`) first; the rollouts through the
-    real strike then guard what it does not cover (strikes later than the nominal's)."""
+    real strike then guard what it does not cover (strikes later than the nominal's).
+    Raises :class:`lqrtree.stopping.Stopped` between levels once ``stop`` holds."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
     if piece_rho is None:
         def piece_rho(sol, c):
-            return sampling_rho(sys, sol, c, opt, rng)
+            return sampling_rho(sys, sol, c, opt, rng, stop)
 
     def ok(c):
+        stop.check()
         try:
             rA = piece_rho(A, c)
         except RuntimeError:             # e.g. an SoS program that certifies nothing at this c

@@ -1,0 +1,92 @@
+"""--executor ray: a pendulum build on a Ray head started on loopback grows the same tree as the
+local-process build of the same seed and workers."""
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ray", reason="Ray is not installed (pip install 'lqrtree[cluster]')")
+
+PY = [sys.executable, "-m", "lqrtree"]
+ARGS = ["build", "pendulum", "--seed", "5", "--max-iter", "40", "--workers", "2", "--quiet"]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _arrays(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files if k != "metadata"}
+
+
+@pytest.fixture
+def ray_env():
+    """Ray (2.61 on) authenticates with a token shared by the cluster and its drivers: a fresh one."""
+    return dict(os.environ, RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=secrets.token_hex(32))
+
+
+@pytest.fixture
+def ray_head(ray_env):
+    """``ray start --head --block`` on loopback in a private temp dir; ended by its own pid (the
+    blocking head takes its cluster down with it), so no other Ray on the machine is touched."""
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    if not os.path.exists(ray_cli):
+        pytest.skip("no ray command beside this Python")
+    port = _free_port()
+    temp = tempfile.mkdtemp(prefix="lqr-ray-", dir="/tmp")   # short: Ray's socket paths have a limit
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", "--node-ip-address=127.0.0.1",
+                             f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                             "--disable-usage-stats", f"--temp-dir={temp}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ray_env)
+    address = f"127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            assert head.poll() is None, head.stderr.read()
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the Ray head did not come up within 120 s")
+        yield address
+    finally:
+        head.terminate()
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait(timeout=30)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_ray_build_equals_the_local_process_build(ray_head, ray_env, tmp_path):
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    res = subprocess.run(PY + ARGS + ["--out", str(local)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    res = subprocess.run(PY + ARGS + ["--out", str(on_ray), "--executor", "ray", "--address", ray_head],
+                         capture_output=True, text=True, timeout=300, env=ray_env)
+    assert res.returncode == 0, res.stderr
+    a, b = _arrays(on_ray / "tree.npz"), _arrays(local / "tree.npz")
+    assert a.keys() == b.keys() and len(b["piece_table"]) > 1
+    for k in b:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_unreachable_ray_address_is_a_one_line_error(tmp_path):
+    res = subprocess.run(PY + ARGS + ["--out", str(tmp_path / "x"), "--executor", "ray",
+                                      "--address", f"127.0.0.1:{_free_port()}"],
+                         capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln]
+    assert res.returncode == 2 and lines[-1].startswith("error: ") and "Ray" in lines[-1], res.stderr
+    assert "Traceback" not in res.stderr
