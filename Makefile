@@ -11,6 +11,9 @@ BUILD_ARGS ?= --time-limit 600 --workers 2
 
 .PHONY: setup demo test clean
 
+# optional extras to install: `make setup EXTRAS=test,cluster` adds Ray (--executor ray)
+EXTRAS ?= test
+
 $(BIN)/lqrtree: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
@@ -18,6 +21,7 @@ $(BIN)/lqrtree: pyproject.toml
 	touch $(BIN)/lqrtree
 
 setup: $(BIN)/lqrtree
+	@if [ "$(EXTRAS)" != "test" ]; then $(BIN)/pip install --quiet -e ".[$(EXTRAS)]"; fi
 
 demo: setup
 	$(BIN)/lqrtree build $(SYSTEM) --out $(OUT)/$(SYSTEM) $(BUILD_ARGS)

@@ -157,6 +157,9 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         if time.perf_counter() - t_start > opt.timeout_s or (abort is not None and abort()):
             raise _Timeout()
 
+    def ended():
+        return "stopped" if abort is not None and abort() else f"timed out after {opt.timeout_s:g} s"
+
     # ---- dynamics defects of all segments (one constraint, exact Jacobian) -------------------
     rows_per_seg = [(N - 1) * n for N in lay.knots]
     n_def = sum(rows_per_seg)
@@ -311,11 +314,11 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         try:
             res = solver.Solve(prog, initial_guess(variant), so)
         except _Timeout:
-            last_status = f"{name}: timed out after {opt.timeout_s:g} s"
+            last_status = f"{name}: {ended()}"
             break
         except Exception as exc:  # the solver's own failure is a planning failure, not a crash
             if isinstance(exc.__cause__, _Timeout) or "_Timeout" in repr(exc):
-                last_status = f"{name}: timed out after {opt.timeout_s:g} s"
+                last_status = f"{name}: {ended()}"
                 break
             last_status = f"{name}: {type(exc).__name__}: {exc}"
             continue

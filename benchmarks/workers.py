@@ -1,0 +1,61 @@
+"""Samples per second with 1 and 2 workers over the same fixed time (issue: workers that pay).
+
+Each system's goal is made once and handed to every build, so the fixed time is all sampling and
+extension; the builds are otherwise the system's defaults with ``--time-limit``.  With N workers
+each batch holds N samples that need an extension (covered ones are drawn in the parent), so
+samples per second should scale with the free cores.  Other work on the machine disturbs the
+figures: run it on an idle machine, or say what else ran.
+
+    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait]
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import git_rev, machine, write_json  # noqa: E402
+
+from lqrtree.planner import build, goal_tree  # noqa: E402
+from lqrtree.systems import get_system  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=120.0, help="wall time of each build (default 120)")
+    ap.add_argument("--systems", nargs="+", default=["cart-pole", "compass-gait"])
+    ap.add_argument("--workers", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="workers.json", help="file name under benchmarks/results")
+    a = ap.parse_args()
+    if not a.seconds > 0:
+        ap.error("--seconds must be > 0")
+
+    rows = []
+    for name in a.systems:
+        sys_ = get_system(name)
+        base = sys_.build_options(seed=a.seed)
+        t = time.perf_counter()
+        goal = goal_tree(sys_, base, np.random.default_rng([a.seed, 2**31]))
+        print(f"{name}: goal made in {time.perf_counter() - t:.1f} s (not counted)", flush=True)
+        first = None
+        for w in a.workers:
+            opts = sys_.build_options(seed=a.seed, workers=w, time_limit_s=a.seconds)
+            tree, rep = build(sys_, opts, goal=goal)
+            rate = rep.samples / rep.wall_time_s
+            first = first or rate
+            rows.append({"system": name, "workers": w, "seconds": rep.wall_time_s, "samples": rep.samples,
+                         "nodes": rep.nodes, "samples_failed": rep.samples_failed,
+                         "samples_per_s": rate, "speedup": rate / first})
+            print(f"{name:13s} workers {w}: {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
+                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker)",
+                  flush=True)
+    path = write_json(a.json, {"commit": git_rev(), "machine": machine(), "seconds": a.seconds,
+                               "load_average_at_end": os.getloadavg(), "rows": rows})
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":    # worker processes import this file: no work at import
+    main()
