@@ -1,15 +1,19 @@
 """Samples per second with 1 and 2 workers over the same fixed time (issue: workers that pay).
 
-Each system's goal is made once and handed to every build, so the fixed time is all sampling and
-extension; the builds are otherwise the system's defaults with ``--time-limit``.  With N workers
-each batch holds N samples that need an extension (covered ones are drawn in the parent), so
-samples per second should scale with the free cores.  Other work on the machine disturbs the
-figures: run it on an idle machine, or say what else ran.
+Each system's goal is made once (kept in out/bench) and handed to every build, so the fixed time
+is all sampling and extension; the builds are otherwise the system's defaults with a time limit.
+With N workers each batch holds N samples that need an extension (covered ones are drawn in the
+parent), so the rate should scale with the free cores.  Other work on the machine disturbs the
+figures: run it on an idle machine, or say what else ran; the cores each build used (CPU time of
+the parent and its workers over wall time) show whether the workers found free cores.  Samples
+per second also depend on the tree each build grew (covered samples cost little), so extension
+attempts per second are printed beside them.
 
     .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait]
 """
 import argparse
 import os
+import resource
 import sys
 import time
 
@@ -20,6 +24,24 @@ from common import git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.planner import build, goal_tree  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
+from lqrtree.tree import load  # noqa: E402
+
+
+def cpu_s() -> float:
+    """CPU time of this process and of its reaped children (the workers, once their pool closed)."""
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+def the_goal(sys_, opts, seed):
+    """The system's goal and the seconds it took to make (0: read from out/bench)."""
+    path = os.path.join("out", "bench", f"goal_{sys_.name}_seed{seed}.npz")
+    if os.path.exists(path):
+        return load(path), 0.0
+    t = time.perf_counter()
+    goal = goal_tree(sys_, opts, np.random.default_rng([seed, 2**31]))
+    goal.save(path)
+    return goal, time.perf_counter() - t
 
 
 def main():
@@ -32,26 +54,29 @@ def main():
     a = ap.parse_args()
     if not a.seconds > 0:
         ap.error("--seconds must be > 0")
-
     rows = []
     for name in a.systems:
         sys_ = get_system(name)
-        base = sys_.build_options(seed=a.seed)
-        t = time.perf_counter()
-        goal = goal_tree(sys_, base, np.random.default_rng([a.seed, 2**31]))
-        print(f"{name}: goal made in {time.perf_counter() - t:.1f} s (not counted)", flush=True)
+        goal, made_s = the_goal(sys_, sys_.build_options(seed=a.seed), a.seed)
+        print(f"{name}: goal {'made in %.1f s' % made_s if made_s else 'read from out/bench'} "
+              "(not counted)", flush=True)
         first = None
         for w in a.workers:
             opts = sys_.build_options(seed=a.seed, workers=w, time_limit_s=a.seconds)
-            tree, rep = build(sys_, opts, goal=goal)
+            c0 = cpu_s()
+            _, rep = build(sys_, opts, goal=goal)
+            cores = (cpu_s() - c0) / rep.wall_time_s
             rate = rep.samples / rep.wall_time_s
+            ext_rate = (rep.samples - rep.samples_inside) / rep.wall_time_s
             first = first or rate
             rows.append({"system": name, "workers": w, "seconds": rep.wall_time_s, "samples": rep.samples,
                          "nodes": rep.nodes, "samples_failed": rep.samples_failed,
-                         "samples_per_s": rate, "speedup": rate / first})
+                         "converged": rep.converged, "samples_per_s": rate, "speedup": rate / first,
+                         "extensions_per_s": ext_rate, "cores_used": cores})
             print(f"{name:13s} workers {w}: {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
-                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker)",
-                  flush=True)
+                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker); "
+                  f"{ext_rate:.3f} extensions/s; {cores:.2f} cores used"
+                  f"{'; converged' if rep.converged else ''}", flush=True)
     path = write_json(a.json, {"commit": git_rev(), "machine": machine(), "seconds": a.seconds,
                                "load_average_at_end": os.getloadavg(), "rows": rows})
     print(f"wrote {path}")

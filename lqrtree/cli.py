@@ -6,7 +6,6 @@ import json
 import math
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -205,6 +204,9 @@ def cmd_build(a) -> int:
     opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
                               time_limit_s=a.time_limit)
     every_s = _checkpoint_interval()
+    executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")
+    if a.address and executor != "ray":
+        raise UserError("--address names a Ray cluster: it needs --executor ray")
     resume = None
     if a.resume:
         try:
@@ -219,7 +221,7 @@ def cmd_build(a) -> int:
     bar = BuildProgress(a.max_iter, disable=a.quiet)
     try:
         tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save, checkpoint_every_s=every_s,
-                          resume=resume, executor=a.executor, address=a.address)
+                          resume=resume, executor=executor, address=a.address)
     except (NotImplementedError, RuntimeError) as exc:    # e.g. no gait, or no certified cycle funnel
         raise UserError(str(exc).splitlines()[0]) from None
     finally:

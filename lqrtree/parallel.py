@@ -59,6 +59,7 @@ class _Processes(Executor):
     def __init__(self, workers: int):
         import multiprocessing as mp
         # the forkserver (and through it every worker) starts with the parent's environment
+        self._env = {v: os.environ.get(v) for v in THREAD_VARS}
         os.environ.update(_single_thread_env())
         self._limiter = _limit_threads()
         # forkserver: workers never inherit a half-initialised solver from the parent
@@ -68,12 +69,13 @@ class _Processes(Executor):
 
     def map(self, fn, arg_lists, stop=None):
         futs = [self.pool.submit(fn, *a) for a in arg_lists]
+        self._abandoned = futs           # until all are back (a second Ctrl-C raises in between)
         pending = set(futs)
         while pending:
             _, pending = cf.wait(pending, timeout=_POLL_S)
             if pending and stop is not None and stop():
-                self._abandoned = list(pending)
                 return None
+        self._abandoned = []
         return [f.result() for f in futs]
 
     def close(self):
@@ -87,6 +89,11 @@ class _Processes(Executor):
         self.pool.shutdown(wait=True)
         if self._limiter is not None:
             self._limiter.restore_original_limits()
+        for v, old in self._env.items():
+            if old is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = old
 
 
 class _Ray(Executor):
@@ -115,12 +122,13 @@ class _Ray(Executor):
     def map(self, fn, arg_lists, stop=None):
         r = self._remote.setdefault(fn, self.ray.remote(num_cpus=1)(fn))
         refs = [r.remote(*a) for a in arg_lists]
+        self._abandoned = refs
         pending = list(refs)
         while pending:
             _, pending = self.ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
             if pending and stop is not None and stop():
-                self._abandoned = pending
                 return None
+        self._abandoned = []
         return self.ray.get(refs)
 
     def close(self):

@@ -420,7 +420,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     opts = opts or BuildOptions()
     if opts.verifier not in ver.VERIFIERS:
         raise ValueError(f"unknown verifier {opts.verifier!r} (choose from {', '.join(ver.VERIFIERS)})")
-    stop = stop or StopCondition.after(opts.time_limit_s)
+    if stop is None:
+        stop = StopCondition.after(opts.time_limit_s)
     rng = np.random.default_rng(opts.seed)
     queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
     if resume is not None:
