@@ -6,8 +6,9 @@ back in sample order, so a build depends only on the seed and the number of work
 executor.
 
 Each worker's numerical thread pools (OpenBLAS, OpenMP, MKL) are pinned to one thread, and so are
-the parent's while workers run: a pool left free takes a second core for small matrix products,
-and N workers then find fewer than N free cores.
+the building process's while it builds, with or without workers: the matrices are small, and a
+pool left free spins a second thread that takes a core's share from the work (N workers then find
+fewer than N free cores; a one-process build on a busy machine does less work per CPU second).
 """
 from __future__ import annotations
 
@@ -37,14 +38,18 @@ def _limit_threads():
 
 
 class Executor:
-    """In process: one worker, nothing to pin."""
+    """In process, its thread pools pinned until :meth:`close`."""
+
+    def __init__(self):
+        self._limiter = _limit_threads()
 
     def map(self, fn, arg_lists, stop=None):
         """``[fn(*a) for a in arg_lists]`` in order; None once ``stop()`` holds before all are back."""
         return [fn(*a) for a in arg_lists]
 
     def close(self):
-        pass
+        if self._limiter is not None:
+            self._limiter.restore_original_limits()
 
 
 def _init_worker():
@@ -61,7 +66,7 @@ class _Processes(Executor):
         # the forkserver (and through it every worker) starts with the parent's environment
         self._env = {v: os.environ.get(v) for v in THREAD_VARS}
         os.environ.update(_single_thread_env())
-        self._limiter = _limit_threads()
+        super().__init__()
         # forkserver: workers never inherit a half-initialised solver from the parent
         self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver"),
                                            initializer=_init_worker)
@@ -87,8 +92,7 @@ class _Processes(Executor):
             for p in list(procs.values()):
                 p.terminate()
         self.pool.shutdown(wait=True)
-        if self._limiter is not None:
-            self._limiter.restore_original_limits()
+        super().close()
         for v, old in self._env.items():
             if old is None:
                 os.environ.pop(v, None)
@@ -115,7 +119,7 @@ class _Ray(Executor):
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 raise RuntimeError(f"cannot start or reach Ray at {address or 'a local instance'}: "
                                    f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-        self._limiter = _limit_threads()
+        super().__init__()
         self._remote = {}
         self._abandoned = []
 
@@ -136,8 +140,7 @@ class _Ray(Executor):
             self.ray.cancel(ref, force=True)
         if self._owner:
             self.ray.shutdown()
-        if self._limiter is not None:
-            self._limiter.restore_original_limits()
+        super().close()
 
 
 def make_executor(workers: int, executor: str | None = None, address: str | None = None) -> Executor:
