@@ -13,8 +13,8 @@ attempts per second are printed beside them.
 """
 import argparse
 import os
-import resource
 import sys
+import threading
 import time
 
 import numpy as np
@@ -27,10 +27,55 @@ from lqrtree.systems import get_system  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
 
 
-def cpu_s() -> float:
-    """CPU time of this process and of its reaped children (the workers, once their pool closed)."""
-    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
-                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+def _cpu_by_pid() -> dict:
+    """{pid: (parent pid, CPU seconds)} of every process (Linux /proc)."""
+    out, tick = {}, os.sysconf("SC_CLK_TCK")
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    rest = fh.read().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            out[int(d)] = (int(rest[1]), (int(rest[11]) + int(rest[12])) / tick)
+    return out
+
+
+class CpuMeter:
+    """CPU seconds used by this process and all its descendants while running: the workers are
+    the forkserver's children, not ours, so getrusage(RUSAGE_CHILDREN) does not see them; /proc is
+    polled instead (a worker's last poll interval is lost)."""
+
+    def __init__(self, every_s: float = 0.5):
+        self.every_s, self.seen, self.start = every_s, {}, {}
+        self._stop = threading.Event()
+
+    def _poll(self):
+        procs = _cpu_by_pid()
+        mine, grew = {os.getpid()}, True
+        while grew:
+            new = {p for p, (pp, _) in procs.items() if pp in mine and p not in mine}
+            mine |= new
+            grew = bool(new)
+        for p in mine:
+            self.seen[p] = procs[p][1]
+
+    def __enter__(self):
+        self._poll()
+        self.start = dict(self.seen)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(self.every_s):
+            self._poll()
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self._poll()
+        self.cpu_s = sum(v - self.start.get(p, 0.0) for p, v in self.seen.items())
 
 
 def the_goal(sys_, opts, seed):
@@ -63,9 +108,9 @@ def main():
         first = None
         for w in a.workers:
             opts = sys_.build_options(seed=a.seed, workers=w, time_limit_s=a.seconds)
-            c0 = cpu_s()
-            _, rep = build(sys_, opts, goal=goal)
-            cores = (cpu_s() - c0) / rep.wall_time_s
+            with CpuMeter() as meter:
+                _, rep = build(sys_, opts, goal=goal)
+            cores = meter.cpu_s / rep.wall_time_s
             rate = rep.samples / rep.wall_time_s
             ext_rate = (rep.samples - rep.samples_inside) / rep.wall_time_s
             first = first or rate

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import os
+import socket
 
 #: environment variables read by the numerical libraries when they load
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
@@ -100,6 +101,18 @@ class _Processes(Executor):
                 os.environ[v] = old
 
 
+def _reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Raise RuntimeError when nothing listens at a ``[ray://]host:port`` address: ray.init
+    itself keeps retrying an address that does not answer for minutes."""
+    host, _, port = address.split("://")[-1].rpartition(":")
+    if not host or not port.isdigit():
+        return                           # e.g. "auto": Ray resolves it
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise RuntimeError(f"cannot reach Ray at {address}: {exc.strerror or exc}") from None
+
+
 class _Ray(Executor):
     def __init__(self, workers: int, address: str | None):
         try:
@@ -110,6 +123,8 @@ class _Ray(Executor):
         self._owner = not ray.is_initialized()
         if self._owner:
             env = {"env_vars": _single_thread_env()}
+            if address:
+                _reachable(address)
             try:
                 if address:
                     ray.init(address=address, runtime_env=env, log_to_driver=False)

@@ -90,16 +90,17 @@ def _umask():
 
 def test_a_build_cut_by_its_time_limit_resumes_to_the_same_tree(uninterrupted, tmp_path):
     out = tmp_path / "cut"
-    res = _run(ARGS + ["--out", str(out), "--time-limit", "4"])
+    whole = json.loads((uninterrupted / "report.json").read_text())
+    # a third of the uninterrupted build's time (measured under the same load) cuts it mid-way
+    res = _run(ARGS + ["--out", str(out), "--time-limit", f"{max(1.0, whole['wall_time_s'] / 3):.2f}"])
     assert res.returncode == 0, res.stderr
     cut = json.loads((out / "report.json").read_text())
-    assert not cut["converged"] and cut["nodes"] < load(uninterrupted).n_nodes
+    assert not cut["converged"] and cut["samples"] < whole["samples"]
     res = _run(ARGS + ["--out", str(out), "--resume"])          # no limit this time
     assert res.returncode == 0, res.stderr
     a, b = _arrays(out / "tree.npz"), _arrays(uninterrupted / "tree.npz")
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in b)
-    assert json.loads((out / "report.json").read_text())["samples"] == \
-        json.loads((uninterrupted / "report.json").read_text())["samples"]
+    assert json.loads((out / "report.json").read_text())["samples"] == whole["samples"]
 
 
 def test_resume_of_a_finished_build_changes_nothing(uninterrupted, tmp_path):
