@@ -1,0 +1,131 @@
+"""Samples per second with 1 and 2 workers over the same fixed time (issue: workers that pay).
+
+Each system's goal is made once (kept in out/bench) and handed to every build, so the fixed time
+is all sampling and extension; the builds are otherwise the system's defaults with a time limit.
+With N workers each batch holds N samples that need an extension (covered ones are drawn in the
+parent), so the rate should scale with the free cores.  Other work on the machine disturbs the
+figures: run it on an idle machine, or say what else ran; the cores each build used (CPU time of
+the parent and its workers over wall time) show whether the workers found free cores.  Samples
+per second also depend on the tree each build grew (covered samples cost little), so extension
+attempts per second are printed beside them.
+
+    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait]
+"""
+import argparse
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import git_rev, machine, write_json  # noqa: E402
+
+from lqrtree.planner import build, goal_tree  # noqa: E402
+from lqrtree.systems import get_system  # noqa: E402
+from lqrtree.tree import load  # noqa: E402
+
+
+def _cpu_by_pid() -> dict:
+    """{pid: (parent pid, CPU seconds)} of every process (Linux /proc)."""
+    out, tick = {}, os.sysconf("SC_CLK_TCK")
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    rest = fh.read().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            out[int(d)] = (int(rest[1]), (int(rest[11]) + int(rest[12])) / tick)
+    return out
+
+
+class CpuMeter:
+    """CPU seconds used by this process and all its descendants while running: the workers are
+    the forkserver's children, not ours, so getrusage(RUSAGE_CHILDREN) does not see them; /proc is
+    polled instead (a worker's last poll interval is lost)."""
+
+    def __init__(self, every_s: float = 0.5):
+        self.every_s, self.seen, self.start = every_s, {}, {}
+        self._stop = threading.Event()
+
+    def _poll(self):
+        procs = _cpu_by_pid()
+        mine, grew = {os.getpid()}, True
+        while grew:
+            new = {p for p, (pp, _) in procs.items() if pp in mine and p not in mine}
+            mine |= new
+            grew = bool(new)
+        for p in mine:
+            self.seen[p] = procs[p][1]
+
+    def __enter__(self):
+        self._poll()
+        self.start = dict(self.seen)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(self.every_s):
+            self._poll()
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self._poll()
+        self.cpu_s = sum(v - self.start.get(p, 0.0) for p, v in self.seen.items())
+
+
+def the_goal(sys_, opts, seed):
+    """The system's goal and the seconds it took to make (0: read from out/bench)."""
+    path = os.path.join("out", "bench", f"goal_{sys_.name}_seed{seed}.npz")
+    if os.path.exists(path):
+        return load(path), 0.0
+    t = time.perf_counter()
+    goal = goal_tree(sys_, opts, np.random.default_rng([seed, 2**31]))
+    goal.save(path)
+    return goal, time.perf_counter() - t
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=120.0, help="wall time of each build (default 120)")
+    ap.add_argument("--systems", nargs="+", default=["cart-pole", "compass-gait"])
+    ap.add_argument("--workers", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="workers.json", help="file name under benchmarks/results")
+    a = ap.parse_args()
+    if not a.seconds > 0:
+        ap.error("--seconds must be > 0")
+    rows = []
+    for name in a.systems:
+        sys_ = get_system(name)
+        goal, made_s = the_goal(sys_, sys_.build_options(seed=a.seed), a.seed)
+        print(f"{name}: goal {'made in %.1f s' % made_s if made_s else 'read from out/bench'} "
+              "(not counted)", flush=True)
+        first = None
+        for w in a.workers:
+            opts = sys_.build_options(seed=a.seed, workers=w, time_limit_s=a.seconds)
+            with CpuMeter() as meter:
+                _, rep = build(sys_, opts, goal=goal)
+            cores = meter.cpu_s / rep.wall_time_s
+            rate = rep.samples / rep.wall_time_s
+            ext_rate = (rep.samples - rep.samples_inside) / rep.wall_time_s
+            first = first or rate
+            rows.append({"system": name, "workers": w, "seconds": rep.wall_time_s, "samples": rep.samples,
+                         "nodes": rep.nodes, "samples_failed": rep.samples_failed,
+                         "converged": rep.converged, "samples_per_s": rate, "speedup": rate / first,
+                         "extensions_per_s": ext_rate, "cores_used": cores})
+            print(f"{name:13s} workers {w}: {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
+                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker); "
+                  f"{ext_rate:.3f} extensions/s; {cores:.2f} cores used"
+                  f"{'; converged' if rep.converged else ''}", flush=True)
+    path = write_json(a.json, {"commit": git_rev(), "machine": machine(), "seconds": a.seconds,
+                               "load_average_at_end": os.getloadavg(), "rows": rows})
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":    # worker processes import this file: no work at import
+    main()
