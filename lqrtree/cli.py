@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="continue the build checkpointed in DIR (same seed, options and workers)")
     b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None, metavar="S",
                    help="stop after S seconds of wall time even if not converged (default: none)")
+    b.add_argument("--goal-funnel", choices=["time", "transverse"], default=None,
+                   help="walkers: the goal's funnel indexed by the cycle's clock (default) or by "
+                        "phase, in transverse coordinates (docs/transverse.md)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
@@ -201,8 +204,10 @@ def cmd_build(a) -> int:
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
+    if a.goal_funnel and sys_.x_goal is not None:
+        raise UserError(f"--goal-funnel is for limit-cycle goals; {a.system} has a fixed point")
     opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
-                              time_limit_s=a.time_limit)
+                              time_limit_s=a.time_limit, goal_funnel=a.goal_funnel)
     every_s = _checkpoint_interval()
     executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")
     if a.address and executor != "ray":
