@@ -36,6 +36,7 @@ from lqrtree.policy import BatchPolicy  # noqa: E402
 from lqrtree.simulation import simulate  # noqa: E402
 from lqrtree.trajopt import CollocationOptions, collocate  # noqa: E402
 from lqrtree.tree import Tree, load  # noqa: E402
+from lqrtree.defaults import build_options
 
 LEADS = (0.3, 0.6, 0.9, 1.3, 1.8)
 
@@ -166,7 +167,7 @@ def main() -> None:
     else:
         from lqrtree.systems import get_system
         sys_ = get_system("compass-gait")
-        opts = sys_.build_options(seed=0)
+        opts = build_options(sys_, seed=0)
         tree, goal = None, goal_tree(sys_, opts, np.random.default_rng([opts.seed, 2**31]))
     if goal.pieces[0].stationary:
         raise SystemExit("ceiling.py measures a walker's tree (a limit-cycle goal)")

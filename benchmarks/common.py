@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import numpy as np
+from lqrtree.defaults import build_options
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -49,7 +50,7 @@ def build_and_evaluate(system: str, verifier: str | None, seed: int, max_iter: i
     from lqrtree.planner import build
     from lqrtree.systems import get_system
     sys_ = get_system(system)
-    opts = sys_.build_options(verifier=verifier, seed=seed, max_iter=max_iter, workers=workers,
+    opts = build_options(sys_, verifier=verifier, seed=seed, max_iter=max_iter, workers=workers,
                               time_limit_s=time_limit_s)
     tree, rep = build(sys_, opts)
     os.makedirs(out_dir, exist_ok=True)

@@ -19,6 +19,7 @@ from common import git_rev, machine, write_json  # noqa: E402
 from lqrtree.planner import build  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
+from lqrtree.defaults import build_options
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--system", default="pendulum")
@@ -31,7 +32,7 @@ if os.path.exists(cache):
     tree = load(cache)
 else:
     t0 = time.perf_counter()
-    opts = sys_.build_options(seed=1, max_iter=10**9, skip_covered=False, max_nodes=a.nodes)
+    opts = build_options(sys_, seed=1, max_iter=10**9, skip_covered=False, max_nodes=a.nodes)
     tree, rep = build(sys_, opts)
     print(f"grew {tree.n_nodes} nodes in {time.perf_counter() - t0:.0f} s")
     tree.save(cache)

@@ -54,6 +54,7 @@ max_iter, samples = (40, 200) if a.quick else (500, 1000)
 from lqrtree.evaluation import evaluate  # noqa: E402
 from lqrtree.planner import build  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
+from lqrtree.defaults import build_options
 
 
 
@@ -91,7 +92,7 @@ for system in (a.systems.split(",") if not (a.imports or a.render or a.soundness
         t0 = time.perf_counter()
         try:
             sys_ = get_system(system)
-            tree, rep = build(sys_, sys_.build_options(verifier=verifier, seed=a.seed, max_iter=max_iter,
+            tree, rep = build(sys_, build_options(sys_, verifier=verifier, seed=a.seed, max_iter=max_iter,
                                                        time_limit_s=a.time_limit))
             out = os.path.join("out", "table1", f"{system}_{verifier}")
             os.makedirs(out, exist_ok=True)

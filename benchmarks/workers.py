@@ -25,6 +25,7 @@ from common import git_rev, machine, write_json  # noqa: E402
 from lqrtree.planner import build, goal_tree  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
+from lqrtree.defaults import build_options
 
 
 def _cpu_by_pid() -> dict:
@@ -102,12 +103,12 @@ def main():
     rows = []
     for name in a.systems:
         sys_ = get_system(name)
-        goal, made_s = the_goal(sys_, sys_.build_options(seed=a.seed), a.seed)
+        goal, made_s = the_goal(sys_, build_options(sys_, seed=a.seed), a.seed)
         print(f"{name}: goal {'made in %.1f s' % made_s if made_s else 'read from out/bench'} "
               "(not counted)", flush=True)
         first = None
         for w in a.workers:
-            opts = sys_.build_options(seed=a.seed, workers=w, time_limit_s=a.seconds)
+            opts = build_options(sys_, seed=a.seed, workers=w, time_limit_s=a.seconds)
             with CpuMeter() as meter:
                 _, rep = build(sys_, opts, goal=goal)
             cores = meter.cpu_s / rep.wall_time_s

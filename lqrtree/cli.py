@@ -206,7 +206,8 @@ def cmd_build(a) -> int:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
     if a.goal_funnel and sys_.x_goal is not None:
         raise UserError(f"--goal-funnel is for limit-cycle goals; {a.system} has a fixed point")
-    opts = sys_.build_options(verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
+    from .defaults import build_options
+    opts = build_options(sys_, verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
                               time_limit_s=a.time_limit, goal_funnel=a.goal_funnel)
     every_s = _checkpoint_interval()
     executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")

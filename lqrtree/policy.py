@@ -4,12 +4,13 @@ the parent at its end, and balance with the goal LQR.
 :class:`BatchPolicy` runs any number of independent closed loops at once (the evaluation
 rollouts); :class:`TreeController` is the single-state, stateful ``ctrl(t, x)`` of the public API,
 built on the same arrays.  It only ever sees (t, x), so it works inside outside simulators.
+(The tree, :class:`lqrtree.tree.Tree`, hands itself in: this module does not import it, so that
+``Tree.controller`` can build a policy without an import cycle.)
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .tree import Tree
 
 
 def _hermite(fl: dict, i0, i1, a, h):
@@ -32,7 +33,7 @@ class BatchPolicy:
     #: shortest time between two look-ups of one closed loop that is outside its funnel [s]
     relookup_period_s: float = 0.02
 
-    def __init__(self, tree: Tree, root_only: bool = False, relookup: bool = True,
+    def __init__(self, tree: "Tree", root_only: bool = False, relookup: bool = True,
                  relookup_margin: float | None = None):
         self.relookup = relookup
         if relookup_margin is not None:
@@ -322,7 +323,7 @@ class TreeController:
     per-call overhead dominates for a single state.
     """
 
-    def __init__(self, tree: Tree, root_only: bool = False):
+    def __init__(self, tree: "Tree", root_only: bool = False):
         self._b = BatchPolicy(tree, root_only=root_only)
         self._wrap = np.nonzero(tree.system.wrap_mask)[0]
         self._umin, self._umax = tree.system.u_min, tree.system.u_max

@@ -5,6 +5,7 @@ import pytest
 
 from lqrtree.planner import build
 from lqrtree.systems import Pendulum, get_system
+from lqrtree.defaults import build_options
 
 
 #: the modules that share the walker's goal (a session fixture)
@@ -29,7 +30,7 @@ def pendulum():
 def small_pendulum_tree(tmp_path_factory):
     """A quickly grown pendulum tree (short MAXITER), shared by the policy, file and CLI tests."""
     sys_ = Pendulum()
-    opts = sys_.build_options(max_iter=40, seed=3)
+    opts = build_options(sys_, max_iter=40, seed=3)
     tree, rep = build(sys_, opts)
     d = tmp_path_factory.mktemp("pend_tree")
     tree.save(os.path.join(d, "tree.npz"))

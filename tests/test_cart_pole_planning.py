@@ -9,6 +9,7 @@ from lqrtree.funnel import ellipsoid_samples
 from lqrtree.planner import alternative_starts, consistent_nominal, extend, goal_tree, _snapshot
 from lqrtree.systems import get_system
 from lqrtree.trajopt import collocate
+from lqrtree.defaults import build_options
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +20,7 @@ def cart_pole():
 @pytest.fixture(scope="module")
 def swing(cart_pole):
     """A collocated swing-up from near hanging down to the goal, with its TVLQR."""
-    opts = cart_pole.build_options()
+    opts = build_options(cart_pole)
     start = np.array([0.3, 0.4, 0.0, 0.0])
     res = None
     for s in [start] + alternative_starts(cart_pole, start, cart_pole.x_goal):
@@ -78,7 +79,7 @@ def test_closed_loop_nominal_is_consistent_and_ends_inside_the_parent(cart_pole,
 
 
 def test_extension_to_the_goal_succeeds(cart_pole):
-    opts = cart_pole.build_options(verifier="sampling")   # a certified funnel, not a large start
+    opts = build_options(cart_pole, verifier="sampling")   # a certified funnel, not a large start
     tree = goal_tree(cart_pole, opts, np.random.default_rng(0))
     ext = extend(cart_pole, *_snapshot(tree), np.array([0.3, 0.4, 0.0, 0.0]), [0, 1], opts)
     assert ext.success, ext.reason

@@ -11,6 +11,7 @@ import pytest
 
 from lqrtree import load
 from lqrtree.cli import main
+from lqrtree.defaults import build_options
 
 PY = [sys.executable, "-m", "lqrtree"]
 
@@ -204,13 +205,13 @@ def test_checkpoints_load_and_match_their_reports(tmp_path):
     from lqrtree.systems import Pendulum
     seen = []
 
-    def checkpoint(tree, rep):
+    def checkpoint(tree, rep, state=None):
         path = tmp_path / f"ck{len(seen)}.npz"
         tree.save(path)
         seen.append((path, json.loads(json.dumps(rep.to_json()))))
 
     sys_ = Pendulum()
-    tree, rep = build(sys_, sys_.build_options(max_iter=6, seed=5), checkpoint=checkpoint,
+    tree, rep = build(sys_, build_options(sys_, max_iter=6, seed=5), checkpoint=checkpoint,
                       checkpoint_every_s=0.0)
     assert len(seen) >= 3
     nodes = []
@@ -228,7 +229,7 @@ def test_checkpoints_load_and_match_their_reports(tmp_path):
 def test_time_limit_ends_a_build(tmp_path, workers):
     out = tmp_path / "tl"
     t0 = time.perf_counter()
-    res = run(["build", "pendulum", "--out", str(out), "--max-iter", "100000", "--time-limit", "4",
+    res = run(["build", "pendulum", "--out", str(out), "--max-iter", "100000", "--time-limit", "8",
                "--workers", str(workers), "--quiet"], timeout=180)   # without the limit: hours
     wall = time.perf_counter() - t0
     assert res.returncode == 0, res.stderr
@@ -236,7 +237,8 @@ def test_time_limit_ends_a_build(tmp_path, workers):
     assert not rep["converged"] and not rep.get("interrupted")
     # stopped by the limit, not by convergence or the sample cap: after it, and within the
     # extensions in flight (a worker's collocation is not cut short; 2 cores shared by the suite)
-    assert 4.0 <= rep["wall_time_s"] <= 60.0 and wall < 120.0
+    # (a batch the limit cuts short is rolled back for --resume: 8 s leaves room for one to finish)
+    assert 8.0 <= rep["wall_time_s"] <= 60.0 and wall < 120.0
     assert 1 <= rep["samples"] < 100000 and load(out).n_nodes == rep["nodes"]
 
 

@@ -10,6 +10,7 @@ from lqrtree.policy import BatchPolicy
 from lqrtree.simulation import simulate
 from lqrtree.systems import get_system
 from lqrtree.verification import VerifierOptions
+from lqrtree.defaults import build_options
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_tree_file_keeps_the_goals_core(walker, goal, tmp_path):
 @pytest.fixture(scope="module")
 def small_tree(walker, goal):
     from lqrtree.planner import build
-    opts = walker.build_options(max_iter=12, max_samples=30, seed=1)
+    opts = build_options(walker, max_iter=12, max_samples=30, seed=1)
     tree, rep = build(walker, opts, goal=goal.tree())
     return tree, rep
 
@@ -198,7 +199,7 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
         targets.append(np.array(x_end))
         return CollocationResult(False, None, status="snopt: infeasible")
     monkeypatch.setattr(planner, "collocate", failing)
-    opts = walker.build_options()
+    opts = build_options(walker)
     x_s = shaped.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
     ext = planner.extend(walker, *snap[:4], x_s, [0, 1], opts, snap[4])
     assert not ext.success and ext.reason.startswith("collocation failed")

@@ -7,6 +7,7 @@ import pytest
 
 from lqrtree.evaluation import default_horizon, funnel_states, goal_success, rollouts
 from lqrtree.simulation import Rollout
+from lqrtree.defaults import build_options
 
 
 def _drake_rollouts(tree, add_plant, X0, duration):
@@ -98,7 +99,7 @@ def cart_pole_tree():
     from lqrtree.planner import _snapshot, extend, goal_tree
     from lqrtree.systems import get_system
     cp = get_system("cart-pole")
-    opts = cp.build_options(verifier="sampling")
+    opts = build_options(cp, verifier="sampling")
     tree = goal_tree(cp, opts, np.random.default_rng(0))
     ext = extend(cp, *_snapshot(tree), np.array([0.3, 0.4, 0.0, 0.0]), [0, 1], opts)
     assert ext.success, ext.reason

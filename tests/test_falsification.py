@@ -8,6 +8,7 @@ from lqrtree.planner import BuildOptions, build, goal_tree
 from lqrtree.simulation import simulate
 from lqrtree.funnel import ellipsoid_samples
 from lqrtree.systems import get_system
+from lqrtree.defaults import build_options
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +52,7 @@ def test_exclude_removes_a_state_from_every_branch_but_not_from_the_goal(small_p
 
 
 def test_a_falsified_cart_pole_tree_does_what_it_claims(cart_pole):
-    opts = cart_pole.build_options(max_iter=60, seed=2)
+    opts = build_options(cart_pole, max_iter=60, seed=2)
     assert opts.verifier == "simulation" and opts.tree_falsification
     tree, rep = build(cart_pole, opts)
     assert rep.converged and rep.samples_inside >= 60 and tree.meta["lookup"] == "cost_to_go"

@@ -5,6 +5,7 @@ from lqrtree.evaluation import evaluate, goal_success, rollouts
 from lqrtree.funnel import ellipsoid_samples
 from lqrtree.planner import build
 from lqrtree.policy import BatchPolicy
+from lqrtree.defaults import build_options
 
 
 def test_states_inside_funnels_reach_the_goal(small_pendulum_tree, rng):
@@ -81,9 +82,9 @@ def _assert_same(a, b):
 
 
 def test_same_seed_same_tree(pendulum):
-    a, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
-    b, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=11))
-    c, _ = build(pendulum, pendulum.build_options(max_iter=8, seed=12))
+    a, _ = build(pendulum, build_options(pendulum, max_iter=8, seed=11))
+    b, _ = build(pendulum, build_options(pendulum, max_iter=8, seed=11))
+    c, _ = build(pendulum, build_options(pendulum, max_iter=8, seed=12))
     assert a.n_nodes >= 2
     _assert_same(a, b)                                  # every array, bit for bit
     fa, fc = a.flat(), c.flat()
@@ -95,7 +96,7 @@ def test_same_seed_same_cart_pole_tree():
     # other winding tried) is as reproducible
     from lqrtree.systems import get_system
     cp = get_system("cart-pole")
-    a, ra = build(cp, cp.build_options(max_iter=3, max_samples=6, seed=4))
-    b, rb = build(cp, cp.build_options(max_iter=3, max_samples=6, seed=4))
+    a, ra = build(cp, build_options(cp, max_iter=3, max_samples=6, seed=4))
+    b, rb = build(cp, build_options(cp, max_iter=3, max_samples=6, seed=4))
     assert a.n_nodes >= 2 and ra.samples == rb.samples
     _assert_same(a, b)

@@ -13,6 +13,7 @@ from lqrtree.planner import build, extend, goal_tree, _snapshot
 from lqrtree.stopping import NEVER, StopCondition, Stopped
 from lqrtree.systems import get_system
 from lqrtree.verification import VerifierOptions, sampling_rho
+from lqrtree.defaults import build_options
 
 
 def test_a_pickled_stop_condition_keeps_its_deadline_not_the_parents_flag():
@@ -31,7 +32,7 @@ def test_a_pickled_stop_condition_keeps_its_deadline_not_the_parents_flag():
 @pytest.fixture(scope="module")
 def cart_pole_goal():
     sys_ = get_system("cart-pole")
-    opts = sys_.build_options(seed=0)
+    opts = build_options(sys_, seed=0)
     return sys_, opts, goal_tree(sys_, opts, np.random.default_rng(0))
 
 
@@ -64,8 +65,8 @@ def test_the_verifiers_end_at_the_stop_condition(cart_pole_goal):
 def test_two_builds_in_one_process_do_not_share_a_stop(cart_pole_goal):
     sys_, opts, tree = cart_pole_goal
     pend = get_system("pendulum")
-    stopped, rep = build(pend, pend.build_options(seed=5, max_iter=40), stop=StopCondition(time.time() - 1.0))
+    stopped, rep = build(pend, build_options(pend, seed=5, max_iter=40), stop=StopCondition(time.time() - 1.0))
     assert rep.samples == 0 and not rep.converged
     # the next build in the process is not stopped by the last one's condition
-    _, rep = build(pend, pend.build_options(seed=5, max_iter=40))
+    _, rep = build(pend, build_options(pend, seed=5, max_iter=40))
     assert rep.converged and rep.nodes > 1

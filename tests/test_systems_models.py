@@ -19,6 +19,7 @@ from pydrake.systems.analysis import Simulator
 from lqrtree.systems import get_system
 from lqrtree.systems.cart_pole import CartPole
 from lqrtree.systems.compass_gait import CompassGait
+from lqrtree.defaults import build_options
 
 RTOL = 1e-9
 
@@ -57,7 +58,7 @@ def test_cart_pole_registry_and_defaults():
     np.testing.assert_array_equal(sys.u_min, [-100.0])
     np.testing.assert_array_equal(sys.Q, np.diag([0.1, 10.0, 0.1, 1.0]))
     np.testing.assert_array_equal(sys.R, [[0.003]])
-    col = sys.build_options().collocation
+    col = build_options(sys).collocation
     assert col.alternative_windings and col.closed_loop_nominal and col.knots == 31
     np.testing.assert_array_equal(sys.sample_region.high, [1.0, np.pi, 2.0, 4.0])
     # the upright goal is an equilibrium

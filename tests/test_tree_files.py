@@ -8,6 +8,7 @@ import pytest
 
 import lqrtree
 from lqrtree.tree import TreeFileError, load
+from lqrtree.defaults import build_options
 
 
 def test_round_trip_preserves_everything(small_pendulum_tree, tmp_path):
@@ -119,11 +120,11 @@ def _custom_trees():
     from lqrtree.systems.compass_gait import CompassGait
     pend = lqrtree.get_system("pendulum", mass=1.3, damping=0.05, torque_limit=2.5, Q=np.diag([5.0, 2.0]),
                               R=[[9.0]], eval_region=Box(np.array([-2.0, -3.0]), np.array([2.0, 3.0])))
-    yield build(pend, pend.build_options(max_iter=5, seed=1))[0]
+    yield build(pend, build_options(pend, max_iter=5, seed=1))[0]
     cp = CartPole(mass_cart=8.0, mass_pole=1.5, length=0.6, force_limit=60.0, Q=np.diag([1.0, 9.0, 0.2, 1.0]),
                   R=np.array([[0.01]]), sample_region=Box(np.array([-0.5, -3.0, -1.0, -2.0]),
                                                           np.array([0.5, 3.0, 1.0, 2.0])))
-    yield goal_tree(cp, cp.build_options(verifier="sampling"), np.random.default_rng(0))
+    yield goal_tree(cp, build_options(cp, verifier="sampling"), np.random.default_rng(0))
     cg = CompassGait(mass_hip=11.0, mass_leg=4.5, slope=0.01, torque_limit=15.0, Q=np.diag([8.0, 9.0, 1.0, 2.0]))
     sol, info = periodic_tvlqr(cg, find_limit_cycle(cg))
     assert info["converged"]

@@ -160,23 +160,11 @@ class System:
     #: of all) or "goal" (least V/rho of the goal's own funnel, i.e. the goal controller)
     outside_fallback: str = "nearest"
 
-    #: documented planning defaults (see :meth:`build_options`)
+    #: documented planning defaults, read by :func:`lqrtree.defaults.build_options` (plain data:
+    #: the model imports nothing of the planners)
     default_verifier: str = "sampling"
     collocation_defaults: dict = {}
     verifier_defaults: dict = {}
-
-    def build_options(self, verifier: str | None = None, **overrides):
-        """The build options this system is documented to use, with ``overrides`` applied."""
-        from ..planner import BuildOptions
-        from ..trajopt import CollocationOptions
-        from ..verification import VerifierOptions
-        opts = BuildOptions(verifier=verifier or self.default_verifier,
-                            collocation=CollocationOptions(**self.collocation_defaults),
-                            verifier_options=VerifierOptions(**self.verifier_defaults))
-        for k, v in overrides.items():
-            if v is not None:
-                setattr(opts, k, v)
-        return opts
 
     # ---- helpers shared by every system ------------------------------------------------------
     def wrap(self, dx: np.ndarray) -> np.ndarray:

@@ -1,0 +1,23 @@
+"""The build options a system is documented to use: its collocation and verifier settings
+(plain data on the model: ``default_verifier``, ``collocation_defaults``, ``verifier_defaults``)
+turned into the planner's options.  Beside the planner, so that models import no planner."""
+from __future__ import annotations
+
+from .planner import BuildOptions
+from .systems.base import System
+from .trajopt import CollocationOptions
+from .verification import VerifierOptions
+
+
+def build_options(system: System, verifier: str | None = None, **overrides) -> BuildOptions:
+    """``system``'s documented build options, with ``overrides`` (BuildOptions fields) applied;
+    None values leave the default."""
+    opts = BuildOptions(verifier=verifier or system.default_verifier,
+                        collocation=CollocationOptions(**system.collocation_defaults),
+                        verifier_options=VerifierOptions(**system.verifier_defaults))
+    for k, v in overrides.items():
+        if v is not None:
+            if not hasattr(opts, k):
+                raise TypeError(f"unknown build option {k!r}")
+            setattr(opts, k, v)
+    return opts
