@@ -13,7 +13,7 @@ import numpy as np
 
 
 
-def _hermite(fl: dict, i0, i1, a, h):
+def hermite_rows(fl: dict, i0, i1, a, h):
     """Nominal state between grid rows by cubic Hermite interpolation (the rows' states and
     velocities): linear interpolation errs by ~h^2 |x''| / 8, which a walker's thin funnels (S up
     to 1e5) would read as leaving the funnel."""
@@ -95,8 +95,8 @@ class BatchPolicy:
     def lookup(self, X: np.ndarray) -> np.ndarray:
         """Best flat row per state: inside a funnel with the least time to go (ties: deepest
         inside) or, for trees that say ``meta["lookup"] == "cost_to_go"``, the least V; states
-        in no funnel get the row with the smallest V / rho."""
-        fl = self.fl
+        in no funnel get the row with the smallest V / rho.  A phase-indexed goal's basin comes
+        first: states in it go to the goal."""
         if self.tv is not None:
             inb = self.tv.contains(self.sys, X)
             if inb.any():
@@ -218,7 +218,7 @@ class BatchPolicy:
         p = self.piece
         beyond = tau - np.clip(tau, self.t0[p], self.tf[p])
         end = np.where(beyond > 0, i1, i0)
-        x0 = _hermite(self.fl, i0, i1, a, self.h[p]) + beyond[:, None] * self.fl["xd0"][end]
+        x0 = hermite_rows(self.fl, i0, i1, a, self.h[p]) + beyond[:, None] * self.fl["xd0"][end]
         return i0, i1, a, x0
 
     # ---- control ------------------------------------------------------------------------

@@ -93,7 +93,7 @@ class _Layout:
         return [(z[xi], z[ui], z[ti]) for xi, ui, ti in zip(self.x_idx, self.u_idx, self.T_idx)]
 
 
-def _autodiff(fun):
+def autodiff_constraint(fun):
     """Wrap ``fun(z) -> (value, jacobian)`` for MathematicalProgram (floats or AutoDiffXd)."""
 
     def wrapped(z):
@@ -189,7 +189,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             r += (N - 1) * n
         return val, jac
 
-    prog.AddConstraint(_autodiff(defects), np.zeros(n_def), np.zeros(n_def), z)
+    prog.AddConstraint(autodiff_constraint(defects), np.zeros(n_def), np.zeros(n_def), z)
 
     # ---- impacts: guard(x-) = 0 and x+ = reset(x-) -------------------------------------------
     def impact_constraint(src_idx, dst_idx):
@@ -203,7 +203,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             jac[1:, n:] = np.eye(n)
             return val, jac
         vars_ = np.concatenate([z[src_idx], z[dst_idx]])
-        prog.AddConstraint(_autodiff(fun), np.zeros(n + 1), np.zeros(n + 1), vars_)
+        prog.AddConstraint(autodiff_constraint(fun), np.zeros(n + 1), np.zeros(n + 1), vars_)
 
     def strike_direction(src_idx, u_idx):
         # d guard / dt = grad g . f(x-, u-) <= -strike_rate_min (the guard's curvature term is
@@ -213,7 +213,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             gg = sys.guard_gradient(xm)
             A, B = sys.jacobians(xm, um)
             return np.array([gg @ sys.f(xm, um)]), np.concatenate([gg @ A, gg @ B])[None]
-        prog.AddConstraint(_autodiff(fun), np.array([-np.inf]), np.array([-opt.strike_rate_min]),
+        prog.AddConstraint(autodiff_constraint(fun), np.array([-np.inf]), np.array([-opt.strike_rate_min]),
                            np.concatenate([z[src_idx], z[u_idx]]))
 
     def strike_side(src_idx):
@@ -228,7 +228,8 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     if periodic:
         impact_constraint(lay.x_idx[-1][-1], lay.x_idx[0][0])
         strike_direction(lay.x_idx[-1][-1], lay.u_idx[-1][-1])
-        strike_side(lay.x_idx[-1][-1])
+        # (no strike_side here: a gait's step ends with its legs apart anyway, and the extra
+        # inactive row moves SNOPT's stopping point by ~3e-3 in the gait)
 
     # ---- boundary conditions, input and duration limits --------------------------------------
     if x_start is not None:
@@ -262,7 +263,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             grad[lay.T_idx[s]] = np.dot(w, q) / (N - 1) + opt.time_weight
         return np.array([val]), grad[None, :]
 
-    prog.AddCost(lambda zz: _autodiff(cost)(zz)[0], z)
+    prog.AddCost(lambda zz: autodiff_constraint(cost)(zz)[0], z)
 
     # ---- initial guess: straight line in state, random inputs (the paper's) ------------------
     guess_seed = int(rng.integers(2**32))
