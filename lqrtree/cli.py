@@ -256,7 +256,7 @@ def cmd_evaluate(a) -> int:
 
 def cmd_simulate(a) -> int:
     from .evaluation import json_safe
-    from .evaluation import default_horizon, goal_success, rollouts
+    from .evaluation import default_horizon, goal_success, rollouts, success_test
     tree = _load(a.dir)
     x0 = parse_vector(a.x0, tree.system.n)
     if a.plot:
@@ -265,8 +265,9 @@ def cmd_simulate(a) -> int:
         _writable_file(a.animate, ".gif", "--animate")
     duration = a.duration or default_horizon(tree)
     roll = rollouts(tree, x0[None], sigma=a.noise, seed=a.seed, duration=duration)
-    ok = bool(goal_success(tree, roll)[0])
-    res = {"x0": x0.tolist(), "duration_s": duration, "success": ok, "in_funnel_at_start": tree.contains(x0),
+    ok = bool(goal_success(tree, roll, a.noise)[0])
+    res = {"x0": x0.tolist(), "duration_s": duration, "success": ok, "success_test": success_test(tree, a.noise),
+           "in_funnel_at_start": tree.contains(x0),
            "impacts": int(roll.impacts[0]), "fallen": bool(roll.fallen[0]),
            "x_final": roll.x[0, -1].tolist()}
     if a.plot:

@@ -47,18 +47,53 @@ def default_horizon(tree: Tree) -> float:
     return max(tree.system.eval_horizon_s, tgo + settle + 1.0)
 
 
-def goal_success(tree: Tree, roll) -> np.ndarray:
-    """Per rollout: did it reach and stay in the goal's funnel?"""
+#: with noise, a fixed point's success set: the stationary spread of its LQR's linear closed loop
+#: under the same noise, {d' Sigma^-1 d <= chi2_n(NOISY_QUANTILE)}, holding the state for at least
+#: NOISY_SHARE of the last settle_s seconds (SPEC §3: no certified set holds a state noise moves)
+NOISY_QUANTILE = 0.999
+NOISY_SHARE = 0.95
+
+
+def success_test(tree: Tree, sigma: float) -> str:
+    """Which success test :func:`goal_success` applies (reported by ``evaluate``)."""
+    fixed = tree.pieces[0].stationary
+    if sigma <= 0:
+        return "goal funnel" if fixed else "10 steps, last 5 gait-like, ends in the certified core"
+    return (f"noise's stationary spread ({NOISY_QUANTILE:g} quantile, {NOISY_SHARE:g} of the last "
+            f"{tree.system.settle_s:g} s)" if fixed else "10 steps without a fall, last 5 gait-like")
+
+
+def noise_spread(tree: Tree, sigma: float) -> np.ndarray:
+    """Sigma^-1 of the goal LQR's stationary spread under velocity noise ``sigma`` (SPEC §6)."""
+    from scipy.linalg import solve_continuous_lyapunov
+    sys = tree.system
+    sol = tree.pieces[0].sol
+    A, B = sys.jacobians(sol.x0[0], sol.u0[0])
+    n = sys.n
+    W = np.diag([0.0] * (n - n // 2) + [sigma ** 2] * (n // 2))
+    Sig = solve_continuous_lyapunov(A - B @ sol.K[0], -W)
+    return np.linalg.inv(0.5 * (Sig + Sig.T))
+
+
+def goal_success(tree: Tree, roll, sigma: float = 0.0) -> np.ndarray:
+    """Per rollout: did it reach and stay in the goal's funnel (:func:`success_test`)?"""
     sys = tree.system
     goal = tree.pieces[0]
+    if goal.stationary and sigma > 0:
+        from scipy.stats import chi2
+        dt = roll.t[1] - roll.t[0]
+        last = max(1, int(round(sys.settle_s / dt)))
+        d = sys.wrap(roll.x[:, -last:] - goal.sol.x0[0])
+        V = np.einsum("bti,ij,btj->bt", d, noise_spread(tree, sigma), d)
+        return (np.mean(V <= chi2.ppf(NOISY_QUANTILE, sys.n), axis=1) >= NOISY_SHARE) & ~roll.fallen
     if goal.stationary:
         dt = roll.t[1] - roll.t[0]
         last = max(1, int(round(sys.settle_s / dt)))
         d = sys.wrap(roll.x[:, -last:] - goal.sol.x0[0])
         V = np.einsum("bti,ij,btj->bt", d, goal.sol.S[0], d)
         return np.all(V <= goal.rho[0], axis=1) & ~roll.fallen
-    from .limit_cycle import cycle_success
-    return cycle_success(tree, roll)
+    from .cycle.judge import cycle_success
+    return cycle_success(tree, roll, noisy=sigma > 0)
 
 
 def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: float = 0.0,
@@ -112,9 +147,9 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     bar = counter(2 * samples, "evaluate", disable=not progress)
     for a in range(0, samples, batch):
         sl = slice(a, a + batch)
-        ok[sl] = goal_success(tree, rollouts(tree, X0[sl], sigma=sigma, seed=seed + a))
+        ok[sl] = goal_success(tree, rollouts(tree, X0[sl], sigma=sigma, seed=seed + a), sigma)
         bar.update(len(X0[sl]))
-        ok_root[sl] = goal_success(tree, rollouts(tree, X0[sl], root_only=True, sigma=sigma, seed=seed + a))
+        ok_root[sl] = goal_success(tree, rollouts(tree, X0[sl], root_only=True, sigma=sigma, seed=seed + a), sigma)
         bar.update(len(X0[sl]))
     bar.close()
     return {
@@ -123,6 +158,7 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
         "samples": int(samples),
         "seed": int(seed),
         "noise_sigma": float(sigma),
+        "success_test": success_test(tree, sigma),
         "success_fraction": float(ok.mean()) if samples else float("nan"),
         "in_funnel_fraction": float(held.mean()) if samples else float("nan"),
         "in_funnel_success_fraction": float(ok[held].mean()) if held.any() else float("nan"),

@@ -188,3 +188,42 @@ def test_cycle_success_counts_steps_and_the_funnel(walker, walker_goal):
         moved = copy.deepcopy(roll)
         moved.x[0, -1] = roll.x[0, -1] + scale * np.sqrt(c) * e
         assert cycle_success(tree, moved)[0] == ok, scale
+
+
+def test_noisy_success_is_walking_gait_like_steps(walker, walker_goal):
+    """SPEC §3 with noise: 10 steps without a fall, the last five within 25 % of the gait's
+    length; a walk whose steps are cut short fails it, and noise-free success needs the core."""
+    from lqrtree.cycle.judge import cycle_success, step_lengths
+    tree = walker_goal.tree()
+    sol = tree.pieces[0].sol
+    roll = _walk(walker, tree, sol.x0[0], 12, walker_goal.cycle.period, 0.05, 4, 3)
+    L = walker.step_length(sol.x0[-1])
+    steps = step_lengths(walker, roll)
+    assert np.all(np.abs(steps - L) < 0.25 * L) and np.abs(np.median(steps) - L) < 0.05 * L
+    assert cycle_success(tree, roll, noisy=True).all()
+    assert not cycle_success(tree, roll, noisy=True, min_steps=13).any()
+    # the same walks with their strikes' pre-impact samples moved to a step of 60 % of the gait's
+    short = copy.deepcopy(roll)
+    dt = roll.t[1] - roll.t[0]
+    for b, times in enumerate(roll.impact_times):
+        k = int(np.floor((times[-1] - roll.t[0]) / dt + 1e-9))
+        x = short.x[b, k]
+        a = np.arcsin(0.6 * L / (2 * walker.l))
+        short.x[b, k, :2] = [-a, a]                        # legs at a shorter step, on the guard
+    assert not cycle_success(tree, short, noisy=True).any()
+
+
+def test_noisy_fixed_point_success_is_the_noise_spread(small_pendulum_tree):
+    """A pendulum held at the top by its LQR under sigma = 0.05 succeeds by the noise's stationary
+    spread (the certified funnel is no test under noise); one left hanging fails."""
+    from lqrtree.evaluation import goal_success, noise_spread, rollouts, success_test
+    tree = small_pendulum_tree[0]
+    top = np.tile([np.pi, 0.0], (20, 1))
+    ok = goal_success(tree, rollouts(tree, top, sigma=0.05, seed=1, duration=4.0), 0.05)
+    assert ok.mean() >= 0.95
+    bottom = np.tile([0.0, 0.0], (5, 1))
+    roll = rollouts(tree, bottom, sigma=0.05, seed=1, duration=0.5)      # too short to swing up
+    assert not goal_success(tree, roll, 0.05).any()
+    S = noise_spread(tree, 0.05)
+    assert np.all(np.linalg.eigvalsh(S) > 0)
+    assert "spread" in success_test(tree, 0.05) and success_test(tree, 0.0) == "goal funnel"
