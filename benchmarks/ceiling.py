@@ -36,14 +36,13 @@ from lqrtree.policy import BatchPolicy  # noqa: E402
 from lqrtree.simulation import simulate  # noqa: E402
 from lqrtree.trajopt import CollocationOptions, collocate  # noqa: E402
 from lqrtree.tree import Tree, load  # noqa: E402
-from lqrtree.defaults import build_options
+from lqrtree.defaults import build_options  # noqa: E402
+from lqrtree.evaluation import region_states as evaluation_region_states  # noqa: E402
 
 LEADS = (0.3, 0.6, 0.9, 1.3, 1.8)
 
 
-def region_states(system, samples: int, seed: int) -> np.ndarray:
-    """The states `lqrtree evaluate --samples N --seed S` draws (lqrtree.evaluation.evaluate)."""
-    return system.sample_states(system.eval_region, np.random.default_rng([seed, 0xE7A1]), samples)
+region_states = evaluation_region_states       # the states `lqrtree evaluate --samples N --seed S` draws
 
 
 def goal_only(tree: Tree) -> Tree:

@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.solvers import MathematicalProgram, Solve
 
 from lqrtree.control.transverse import TransversePolicy
-from lqrtree.evaluation import goal_success, rollouts
+from lqrtree.evaluation import goal_success, region_states, rollouts
 from lqrtree.funnels.transverse import gait_funnel
 from lqrtree.limit_cycle import goal_cycle
 from lqrtree.simulation import simulate
@@ -59,7 +59,7 @@ def main():
     goal = goal_cycle(sys_, seed=0)
     tree = goal.tree()
     t_goal = time.perf_counter() - t0
-    X0 = sys_.sample_states(sys_.eval_region, np.random.default_rng([a.seed, 0xE7A1]), a.samples)
+    X0 = region_states(sys_, a.samples, a.seed)
     ok_time = goal_success(tree, rollouts(tree, X0, root_only=True, seed=a.seed))
     in_basin = np.array([tree.contains(x) for x in X0])
 

@@ -127,19 +127,23 @@ def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
     return np.array(out)
 
 
+def region_states(system, samples: int, seed: int) -> np.ndarray:
+    """The states ``lqrtree evaluate --samples N --seed S`` draws from the evaluation region: a
+    stream of their own (with default_rng(seed) a build and an evaluation of the same seed would
+    draw the same states, and the evaluation would test the build's own samples)."""
+    return system.sample_states(system.eval_region, np.random.default_rng([seed, 0xE7A1]), samples)
+
+
 def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int = 250,
              progress: bool = False, inside: bool = False) -> dict:
     """The report of SPEC §3 ``evaluate`` (``inside``: states drawn inside the funnels)."""
     t0 = time.perf_counter()
     sys = tree.system
-    # a stream of its own: with default_rng(seed) a build and an evaluation of the same seed
-    # would draw the same states, and the evaluation would test the build's own samples
-    rng = np.random.default_rng([seed, 0xE7A1])
     if inside:
-        X0 = funnel_states(tree, rng, samples)
+        X0 = funnel_states(tree, np.random.default_rng([seed, 0xE7A1]), samples)
         held = np.ones(samples, dtype=bool)          # funnel_states keeps only claimed states
     else:
-        X0 = sys.sample_states(sys.eval_region, rng, samples)
+        X0 = region_states(sys, samples, seed)
         held = np.array([tree.contains(x) for x in X0], dtype=bool)
     ok = np.zeros(samples, dtype=bool)
     ok_root = np.zeros(samples, dtype=bool)

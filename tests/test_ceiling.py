@@ -21,11 +21,23 @@ def walker():
 
 
 def test_the_states_are_those_evaluate_draws(walker, monkeypatch):
+    assert ceiling.region_states is evaluation.region_states
     seen = []
-    monkeypatch.setattr(evaluation, "rollouts", lambda tree, X, **kw: seen.append(X.copy()))
-    monkeypatch.setattr(evaluation, "goal_success", lambda tree, roll: np.zeros(len(seen[-1]), bool))
-    evaluation.evaluate(SimpleNamespace(system=walker, contains=lambda x: False), 7, 3)
-    np.testing.assert_array_equal(seen[0], ceiling.region_states(walker, 7, 3))
+
+    class Drawn(Exception):
+        pass
+
+    def record(system, samples, seed):
+        seen.append((system, samples, seed))
+        raise Drawn
+    monkeypatch.setattr(evaluation, "region_states", record)
+    with pytest.raises(Drawn):
+        evaluation.evaluate(SimpleNamespace(system=walker, contains=lambda x: False), 7, 3)
+    assert seen == [(walker, 7, 3)]
+    # and the draw is evaluate's own stream, not the build's
+    monkeypatch.undo()
+    X = evaluation.region_states(walker, 7, 3)
+    assert not np.allclose(X, walker.sample_states(walker.eval_region, np.random.default_rng(3), 7))
 
 
 def test_core_plans_and_rolls_out_two_states(walker):
