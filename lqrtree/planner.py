@@ -17,6 +17,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field, asdict, fields
+from enum import Enum
 
 import numpy as np
 
@@ -71,16 +72,31 @@ class BuildOptions:
         return asdict(self)
 
 
+class Outcome(str, Enum):
+    """How an extension ended; report.json's ``failure_reasons`` counts the failures by value."""
+
+    ADDED = "added"
+    OUTSIDE = "target outside the verified tree"
+    COLLOCATION = "collocation failed"
+    VERIFICATION = "verification failed"
+    EMPTY = "verified funnel is empty at the sample"
+
+
 @dataclass
 class Extension:
     """Result of one attempt to connect a sample to the tree."""
 
     success: bool
-    reason: str
+    outcome: "Outcome"
     sols: list[GridSolution] | None = None
     rhos: list[np.ndarray] | None = None
     parent_row: int = -1
     timings: dict = field(default_factory=lambda: {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0})
+    detail: str = ""         #: the solver's or verifier's own words, where it gave some
+
+    @property
+    def reason(self) -> str:
+        return f"{self.outcome.value} ({self.detail})" if self.detail else self.outcome.value
 
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
@@ -215,7 +231,7 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
                 break
     tm["trajopt"] = time.perf_counter() - t
     if not res.success:
-        return Extension(False, f"collocation failed ({res.status})", timings=tm)
+        return Extension(False, Outcome.COLLOCATION, timings=tm, detail=str(res.status))
     t = time.perf_counter()
     sols = tvlqr(sys, res.trajectory, S[j], substeps=opts.substeps, jump=opts.jump)
     rho_end = float(rho[j])
@@ -231,11 +247,11 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
         r = verify_branch(sys, sols[0], rho_end, opts, rng, stop)
     except Exception as exc:  # a numerically failed program rejects the branch, not the build
         tm["verify"] = time.perf_counter() - t
-        return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
+        return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
     tm["verify"] = time.perf_counter() - t
     if not r[0] > opts.verifier_options.rho_floor:
-        return Extension(False, "verified funnel is empty at the sample", timings=tm)
-    return Extension(True, "added", [sols[0]], [r], int(rows[j]), tm)
+        return Extension(False, Outcome.EMPTY, timings=tm)
+    return Extension(True, Outcome.ADDED, [sols[0]], [r], int(rows[j]), tm)
 
 
 def _snapshot(tree: Tree):
@@ -324,9 +340,9 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
             break
     tm["trajopt"] = time.perf_counter() - t
     if res is None:
-        return Extension(False, "target outside the verified tree", timings=tm)
+        return Extension(False, Outcome.OUTSIDE, timings=tm)
     if not res.success:
-        return Extension(False, f"collocation failed ({res.status})", timings=tm)
+        return Extension(False, Outcome.COLLOCATION, timings=tm, detail=str(res.status))
     t = time.perf_counter()
     sols = tvlqr(sys, res.trajectory, links["S"][target], substeps=opts.substeps, jump=opts.jump)
     tm["tvlqr"] = time.perf_counter() - t
@@ -344,11 +360,11 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
                                      sos_jump=opts.verifier == "sos", stop=stop)
     except Exception as exc:
         tm["verify"] = time.perf_counter() - t
-        return Extension(False, f"verification failed ({type(exc).__name__}: {exc})", timings=tm)
+        return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
     tm["verify"] = time.perf_counter() - t
     if any(r is None for r in rhos) or not rhos[0][0] > vo.rho_floor:
-        return Extension(False, "verified funnel is empty at the sample", timings=tm)
-    return Extension(True, "added", sols, rhos, int(target), tm)
+        return Extension(False, Outcome.EMPTY, timings=tm)
+    return Extension(True, Outcome.ADDED, sols, rhos, int(target), tm)
 
 
 @dataclass
@@ -535,7 +551,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
                     streak += 1
                 else:
                     rep.samples_failed += 1
-                    key = ext.reason.split(" (")[0]
+                    key = ext.outcome.value
                     rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
                     streak += 1
             rep.nodes = tree.n_nodes
