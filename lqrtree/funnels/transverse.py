@@ -71,16 +71,6 @@ class TransverseFunnel:
         inside = found & (tau >= fr.t[0] - 1e-9) & (tau <= fr.t[-1] + 1e-9) & (V <= rho)
         return inside & sys.admissible(X) & (fr.chart_margin(X, np.clip(tau, fr.t[0], fr.t[-1])) > 0)
 
-    def control(self, sys: System, X: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """u = sat(u*(tau) - K_perp(tau) x_perp) at the states' phases."""
-        fr = self.frame
-        tc = np.clip(tau, fr.t[0], fr.t[-1])
-        xp = fr.coordinates(X, tc)
-        i0, a = self.rows(tc)
-        K = (1 - a)[:, None, None] * self.lqr.K[i0] + a[:, None, None] * self.lqr.K[i0 + 1]
-        u0 = (1 - a)[:, None] * fr.u0[i0] + a[:, None] * fr.u0[i0 + 1]
-        return sys.saturate(u0 - np.einsum("bij,bj->bi", K, xp))
-
 
 def _flow_rates(sys: System, L: TransverseLQR, S: np.ndarray, Sdot: np.ndarray, k: int, xp: np.ndarray):
     """(dV/dtau, tau') at transverse points xp (B, n-1) of section k under the transverse law."""
@@ -201,23 +191,18 @@ class TransverseBasin:
     rho: np.ndarray          #: (G,)
     info: dict
 
+    def __post_init__(self):
+        G, p = self.core.S.shape[:2]
+        # the ball as a funnel of the identity form: one phase, V and containment test for both
+        self._ball = TransverseFunnel(self.core.lqr, np.broadcast_to(np.eye(p), (G, p, p)),
+                                      np.zeros((G, p, p)), self.rho, self.info)
+
     def evaluate(self, X: np.ndarray, guess: np.ndarray | None = None):
         """(V, rho, tau, found): V = |x_perp|^2 at each state's phase."""
-        fr = self.core.frame
-        X = np.atleast_2d(np.asarray(X, float))
-        tau, found = fr.phase(X, guess)
-        tc = np.clip(tau, fr.t[0], fr.t[-1])
-        xp = fr.coordinates(X, tc)
-        i0, a = self.core.rows(tc)
-        return np.einsum("bi,bi->b", xp, xp), (1 - a) * self.rho[i0] + a * self.rho[i0 + 1], tau, found
+        return self._ball.evaluate(np.atleast_2d(np.asarray(X, float)), guess)
 
     def contains(self, sys: System, X: np.ndarray) -> np.ndarray:
-        X = np.atleast_2d(np.asarray(X, float))
-        V, rho, tau, found = self.evaluate(X)
-        fr = self.core.frame
-        tc = np.clip(tau, fr.t[0], fr.t[-1])
-        return (found & (tau >= fr.t[0] - 1e-9) & (tau <= fr.t[-1] + 1e-9) & (V <= rho) & sys.admissible(X)
-                & (fr.chart_margin(X, tc) > 0))
+        return self._ball.contains(sys, X)
 
 
 def basin_trials(sys: System, core: TransverseFunnel, levels: np.ndarray, rng: np.random.Generator,
