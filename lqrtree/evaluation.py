@@ -79,17 +79,14 @@ def goal_success(tree: Tree, roll, sigma: float = 0.0) -> np.ndarray:
     """Per rollout: did it reach and stay in the goal's funnel (:func:`success_test`)?"""
     sys = tree.system
     goal = tree.pieces[0]
-    if goal.stationary and sigma > 0:
-        from scipy.stats import chi2
-        dt = roll.t[1] - roll.t[0]
-        last = max(1, int(round(sys.settle_s / dt)))
-        d = sys.wrap(roll.x[:, -last:] - goal.sol.x0[0])
-        V = np.einsum("bti,ij,btj->bt", d, noise_spread(tree, sigma), d)
-        return (np.mean(V <= chi2.ppf(NOISY_QUANTILE, sys.n), axis=1) >= NOISY_SHARE) & ~roll.fallen
     if goal.stationary:
         dt = roll.t[1] - roll.t[0]
         last = max(1, int(round(sys.settle_s / dt)))
         d = sys.wrap(roll.x[:, -last:] - goal.sol.x0[0])
+        if sigma > 0:
+            from scipy.stats import chi2
+            V = np.einsum("bti,ij,btj->bt", d, noise_spread(tree, sigma), d)
+            return (np.mean(V <= chi2.ppf(NOISY_QUANTILE, sys.n), axis=1) >= NOISY_SHARE) & ~roll.fallen
         V = np.einsum("bti,ij,btj->bt", d, goal.sol.S[0], d)
         return np.all(V <= goal.rho[0], axis=1) & ~roll.fallen
     from .cycle.judge import cycle_success

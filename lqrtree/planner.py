@@ -131,6 +131,8 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
         # return map's Taylor model) and its basin by rollouts into the core (lqrtree.limit_cycle)
         from .limit_cycle import goal_cycle, transverse_goal
         seed = int(rng.integers(2**31))
+        if opts.goal_funnel not in ("time", "transverse"):
+            raise ValueError(f"unknown goal_funnel {opts.goal_funnel!r} (time or transverse)")
         if opts.goal_funnel == "transverse":
             return transverse_goal(sys, seed=seed).tree()
         return goal_cycle(sys, verifier_options=opts.verifier_options, seed=seed,
