@@ -109,6 +109,14 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--goal-funnel", choices=["time", "transverse"], default=None,
                    help="walkers: the goal's funnel indexed by the cycle's clock (default) or by "
                         "phase, in transverse coordinates (docs/transverse.md)")
+    b.add_argument("--goal-end", choices=["point", "phase"], default=None,
+                   help="walkers: a branch onto the gait ends at its point a lead ahead, or anywhere "
+                        "near it (free phase; docs/walker.md)")
+    b.add_argument("--max-strikes", type=_positive_int("--max-strikes"), default=None, metavar="N",
+                   help="walkers: heel strikes a branch may plan through (1 or 2)")
+    b.add_argument("--walker-rollouts", choices=["parent", "goal"], default=None,
+                   help="walkers, --verifier simulation: branch rollouts must reach the parent's "
+                        "funnel slice, or walk into the gait (docs/walker.md)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
@@ -204,11 +212,16 @@ def cmd_build(a) -> int:
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
-    if a.goal_funnel and sys_.x_goal is not None:
-        raise UserError(f"--goal-funnel is for limit-cycle goals; {a.system} has a fixed point")
+    for flag, value in (("--goal-funnel", a.goal_funnel), ("--goal-end", a.goal_end),
+                        ("--max-strikes", a.max_strikes), ("--walker-rollouts", a.walker_rollouts)):
+        if value is not None and sys_.x_goal is not None:
+            raise UserError(f"{flag} is for limit-cycle goals; {a.system} has a fixed point")
+    if a.max_strikes is not None and a.max_strikes > 2:
+        raise UserError("--max-strikes: at most 2")
     from .defaults import build_options
     opts = build_options(sys_, verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
-                              time_limit_s=a.time_limit, goal_funnel=a.goal_funnel)
+                              time_limit_s=a.time_limit, goal_funnel=a.goal_funnel, goal_end=a.goal_end,
+                              max_strikes=a.max_strikes, walker_rollouts=a.walker_rollouts)
     every_s = _checkpoint_interval()
     executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")
     if a.address and executor != "ray":

@@ -9,12 +9,21 @@ from .trajopt import CollocationOptions
 from .verification import VerifierOptions
 
 
+#: planner settings a system's builds use unless told otherwise (BuildOptions fields), by system
+#: name, with the reason measured in docs/walker.md
+PLANNER_DEFAULTS: dict[str, dict] = {
+    "compass-gait": {},
+}
+
+
 def build_options(system: System, verifier: str | None = None, **overrides) -> BuildOptions:
     """``system``'s documented build options, with ``overrides`` (BuildOptions fields) applied;
     None values leave the default."""
     opts = BuildOptions(verifier=verifier or system.default_verifier,
                         collocation=CollocationOptions(**system.collocation_defaults),
                         verifier_options=VerifierOptions(**system.verifier_defaults))
+    overrides = {**PLANNER_DEFAULTS.get(system.name, {}),
+                 **{k: v for k, v in overrides.items() if v is not None}}
     for k, v in overrides.items():
         if v is not None:
             if not hasattr(opts, k):

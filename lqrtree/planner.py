@@ -26,7 +26,8 @@ from .control import GridSolution, lqr, tvlqr
 from .stopping import NEVER, StopCondition
 from .systems import System, get_system
 from .trajectory import Segment, Trajectory
-from .trajopt import CollocationOptions, collocate
+from .trajopt import CollocationOptions, PhaseEnd, collocate
+from .funnels.rollout import goal_rollout_level
 from .tree import Piece, Tree
 from . import verification as ver
 
@@ -67,6 +68,19 @@ class BuildOptions:
     #: limit-cycle goals: "time" (the funnel indexed by the cycle's clock, lqrtree.limit_cycle)
     #: or "transverse" (indexed by phase, lqrtree.funnels.transverse; docs/transverse.md)
     goal_funnel: str = "time"
+    #: walkers: where a branch whose nearest row is on the gait ends: "point" (the gait's row a
+    #: lead ahead, fixed) or "phase" (anywhere on the gait within ``phase_window_s`` of that row:
+    #: the end's phase is a decision variable of the collocation, then snapped to the nearest
+    #: row and solved once more with that end fixed)
+    goal_end: str = "point"
+    #: half-width of that window [s]
+    phase_window_s: float = 0.15
+    #: walkers: heel strikes a branch may plan through on its way to its end
+    max_strikes: int = 1
+    #: walkers with the ``simulation`` verifier: what a branch's rollouts must reach, "parent"
+    #: (its parent's funnel slice, Reist & Tedrake's test) or "goal" (the evaluation's success
+    #: test, following the branch's chain to the gait: lqrtree.funnels.rollout)
+    walker_rollouts: str = "parent"
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -121,6 +135,13 @@ def _falsifies(sys: System, opts: BuildOptions) -> bool:
     # the tree and 1000 evaluation states gave success 0.002 against 0.124 for the gait's own
     # controller: large fresh funnels around a gait take every state off it
     return opts.verifier == "simulation" and opts.tree_falsification and not sys.hybrid
+
+
+def _to_goal(sys: System, opts: BuildOptions) -> bool:
+    # walkers' branches certified by rollouts to the goal (lqrtree.funnels.rollout)
+    if opts.walker_rollouts not in ("parent", "goal"):
+        raise ValueError(f"unknown walker_rollouts {opts.walker_rollouts!r} (parent or goal)")
+    return bool(sys.hybrid) and opts.verifier == "simulation" and opts.walker_rollouts == "goal"
 
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
@@ -263,7 +284,7 @@ def _snapshot(tree: Tree):
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = {"offsets": fl["offsets"], "t": fl["t"], "x0": fl["x0"], "u0": fl["u0"], "xd0": fl["xd0"],
+    links = {"tree": tree, "offsets": fl["offsets"], "t": fl["t"], "x0": fl["x0"], "u0": fl["u0"], "xd0": fl["xd0"],
              "S": fl["S"], "rho": fl["rho"],
              "next_piece": np.array([p.next_piece for p in tree.pieces]),
              "next_index": np.array([p.next_index for p in tree.pieces]),
@@ -316,11 +337,56 @@ def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
     return Trajectory(segs)
 
 
+def _gait_curve(links: dict):
+    """The gait (the goal's piece, flat rows offsets[0]..offsets[1]) as a C1 curve of its clock:
+    cubic Hermite through the rows' states and velocities (the policy's own interpolant)."""
+    from scipy.interpolate import CubicHermiteSpline
+    a, b = int(links["offsets"][0]), int(links["offsets"][1])
+    spline = CubicHermiteSpline(links["t"][a:b], links["x0"][a:b], links["xd0"][a:b], axis=0)
+    slope = spline.derivative()
+    return (a, b), lambda tau: (spline(tau), slope(tau))
+
+
+def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop: StopCondition):
+    """Collocation from ``x_s`` to the tree ahead of flat row ``j``: the first of ``opts.leads_s``
+    whose solve succeeds.  Returns (result or None, target row).  On the gait (``goal_end ==
+    "phase"``) the end is free within the phase window around each lead's target."""
+    on_gait = opts.goal_end == "phase" and j < links["offsets"][1]
+    if on_gait:
+        (a, b), curve = _gait_curve(links)
+        tg = links["t"][a:b]
+    tried, res, target = set(), None, -1
+    for lead in opts.leads_s:
+        target, path, impacts = _advance(links, j, lead, max_impacts=opts.max_strikes)
+        if target in tried or links["rho"][target] <= 0:
+            continue                     # the tree ends before this lead, or outside its funnels
+        tried.add(target)
+        guess = _tree_guess(sys, links, path, x_s)
+        if not on_gait:
+            res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
+                            rng=rng, guess=guess, abort=stop)
+        else:
+            w = opts.phase_window_s
+            end = PhaseEnd(curve, max(tg[0], tg[target - a] - w), min(tg[-1], tg[target - a] + w),
+                           float(tg[target - a]))
+            res = collocate(sys, x_s, None, impacts=impacts, options=opts.collocation, rng=rng,
+                            guess=guess, abort=stop, end_phase=end)
+            if res.success:
+                # the tree links rows: snap the end to the gait's nearest row, solve once more
+                target = a + int(np.argmin(np.abs(tg - res.info["end_phase"])))
+                res = collocate(sys, x_s, links["x0"][target], impacts=impacts,
+                                options=opts.collocation, rng=rng, guess=res.trajectory, abort=stop)
+        if res.success or stop():
+            break
+    return res, target
+
+
 def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions, links,
                    stop: StopCondition = NEVER) -> Extension:
     """A walker's extension: nearest row by V / rho, a target ``opts.leads_s`` ahead of it along the
-    tree (the first lead whose collocation succeeds), hybrid collocation through the impacts on
-    the way (none or one; impact time free), the tree's motion as the first guess, TVLQR with the
+    tree (the first lead whose collocation succeeds; on the gait optionally anywhere near it,
+    ``opts.goal_end``), hybrid collocation through the impacts on the way (up to
+    ``opts.max_strikes``; impact times free), the tree's motion as the first guess, TVLQR with the
     jump, and the funnels verified backwards — through the impact by
     :func:`lqrtree.verification.hybrid_rho`."""
     rng = np.random.default_rng(seed)
@@ -328,18 +394,8 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     d = sys.wrap(x_s - x0)
     ratio = np.einsum("ki,kij,kj->k", d, S, d) / rho
     j = int(rows[int(np.argmin(ratio))])
-    tried, res, target = set(), None, -1
     t = time.perf_counter()
-    for lead in opts.leads_s:
-        target, path, impacts = _advance(links, j, lead)
-        if target in tried or links["rho"][target] <= 0:
-            continue                     # the tree ends before this lead, or outside its funnels
-        tried.add(target)
-        guess = _tree_guess(sys, links, path, x_s)
-        res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
-                        rng=rng, guess=guess, abort=stop)
-        if res.success or stop():
-            break
+    res, target = _plan_hybrid(sys, links, j, x_s, rng, opts, stop)
     tm["trajopt"] = time.perf_counter() - t
     if res is None:
         return Extension(False, Outcome.OUTSIDE, timings=tm)
@@ -350,6 +406,12 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     vo = opts.verifier_options
+    if _to_goal(sys, opts):
+        level, _ = goal_rollout_level(links["tree"], sols, target, rng)
+        tm["verify"] = time.perf_counter() - t
+        if not level > 0:
+            return Extension(False, Outcome.EMPTY, timings=tm)
+        return Extension(True, Outcome.ADDED, sols, [np.full(len(s.t), level) for s in sols], int(target), tm)
     try:
         rhos = [None] * len(sols)
         rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng, stop)
@@ -469,6 +531,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     falsify = _falsifies(sys, opts)
     if falsify:
         tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
+    if _to_goal(sys, opts):
+        tree.meta["branch_funnels"] = "rollouts to the goal"   # see BatchPolicy.commit
 
     def save():
         _finish(rep, t_start)

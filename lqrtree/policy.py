@@ -70,6 +70,10 @@ class BatchPolicy:
         # way into the core), and switching from it to branches was measured to hurt (states
         # inside branch funnels of a 41-node tree: 0.83 success with switching, see README)
         self.stay = np.array([p.node == 0 and not p.stationary for p in tree.pieces])
+        #: branch funnels certified by rollouts that follow the branch's chain to the goal
+        #: (lqrtree.funnels.rollout): a loop that enters such a funnel stays on its chain, as
+        #: the test rollouts did, instead of looking up again when it leaves the ellipsoids
+        self.commit = tree.meta.get("branch_funnels") == "rollouts to the goal"
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
@@ -86,10 +90,11 @@ class BatchPolicy:
         self.u_prev = np.zeros((batch, self.sys.m))
         self.last_lookup = np.full(batch, -np.inf)
         self.goal_tau = np.full(batch, np.nan)
+        self.committed = np.zeros(batch, dtype=bool)
 
     def select(self, keep: np.ndarray) -> None:
         """Keep only the closed loops ``keep`` (a mask or indices), in that order."""
-        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau"):
+        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau", "committed"):
             setattr(self, name, getattr(self, name)[keep])
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
@@ -175,6 +180,13 @@ class BatchPolicy:
         r = self.lookup(X[which])
         self.piece[which] = self.fl["piece"][r]
         self.offset[which] = self.entry_clock(X[which], r) - t[which]
+        if self.commit:
+            self.committed[which] = self.holds(X[which], r)
+
+    def holds(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Whether row r's funnel slice holds each state."""
+        d = self.sys.wrap(X - self.fl["x0"][r])
+        return np.einsum("bi,bij,bj->b", d, self.fl["S"][r], d) <= self.fl["rho"][r]
 
     def entry_clock(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Clock on row r's piece at which to start tracking state X: the row's time, refined for
@@ -263,13 +275,12 @@ class BatchPolicy:
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
         # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
         # the whole tree; doing it at every sample made walker evaluations ten times slower)
-        outside &= (t - self.last_lookup >= self.relookup_period_s) & ~self.stay[self.piece]
+        outside &= (t - self.last_lookup >= self.relookup_period_s) & ~self.stay[self.piece] & ~self.committed
         if self.relookup and outside.any():
             self.last_lookup[outside] = t[outside]
             # left the current funnel (noise, a push): switch if another funnel holds the state
             r = self.lookup(X[outside])
-            d_new = self.sys.wrap(X[outside] - fl["x0"][r])
-            holds = np.einsum("bi,bij,bj->b", d_new, fl["S"][r], d_new) <= fl["rho"][r]
+            holds = self.holds(X[outside], r)
             idx = np.nonzero(outside)[0][holds]
             if len(idx):
                 self.piece[idx] = fl["piece"][r[holds]]
@@ -337,12 +348,14 @@ class TreeController:
         self._u_prev = np.zeros(len(self._umin))
         self._last_lookup = -np.inf
         self._goal_tau, self._x_prev_goal = None, None
+        self._committed = False
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
         r = b.lookup(x[None])
         self._p = int(b.fl["piece"][r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
+        self._committed = bool(b.commit and b.holds(x[None], r)[0])
 
     def _grid(self, p: int, tau: float) -> tuple[int, int, float]:
         """Flat rows around clock ``tau`` on piece p and the weight between them (clamped to the
@@ -413,7 +426,8 @@ class TreeController:
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if (b.relookup and not b.stay[self._p] and d @ fl["S"][i0] @ d > (1.0 + b.relookup_margin) * rho
+        if (b.relookup and not b.stay[self._p] and not self._committed
+                and d @ fl["S"][i0] @ d > (1.0 + b.relookup_margin) * rho
                 and t - self._last_lookup >= b.relookup_period_s):
             self._last_lookup = t
             # pushed out of the funnel being tracked: take another one if it holds the state

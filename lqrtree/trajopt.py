@@ -66,6 +66,19 @@ class CollocationOptions:
 
 
 @dataclass
+class PhaseEnd:
+    """An end anywhere on a curve: x_N = x*(tau) with the phase tau a decision variable in
+    [lo, hi] (a branch may end at any phase of a gait instead of at one point of it).
+
+    ``curve(tau)`` returns (x*(tau), dx*/dtau); the constraint's Jacobian is [I, -dx*/dtau]."""
+
+    curve: object
+    lo: float
+    hi: float
+    guess: float
+
+
+@dataclass
 class CollocationResult:
     success: bool
     trajectory: Trajectory | None
@@ -140,11 +153,12 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
               impacts: int = 0, periodic: bool = False, options: CollocationOptions | None = None,
               rng: np.random.Generator | None = None,
               guess: Trajectory | None = None,
-              extra_constraints=None, abort=None) -> CollocationResult:
+              extra_constraints=None, abort=None, end_phase: PhaseEnd | None = None) -> CollocationResult:
     """Plan from ``x_start`` to ``x_end`` through ``impacts`` impacts (mode sequence of
     ``impacts + 1`` segments), or a periodic orbit (``periodic=True``: x_start = reset(x_end)).
 
-    ``x_start``/``x_end`` may be None (free).  Failures (infeasible, timed out, solver error) come
+    ``x_start``/``x_end`` may be None (free); ``end_phase`` puts the end on a curve at a free
+    phase instead (``info["end_phase"]`` is the phase found).  Failures (infeasible, timed out, solver error) come
     back as ``success=False``, never as exceptions.  ``abort()`` returning True ends a solve early
     (a build's :class:`lqrtree.stopping.StopCondition`: out of time or interrupted).
     """
@@ -154,7 +168,8 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     nseg = impacts + 1
     lay = _Layout(n, m, [opt.knots] * nseg)
     prog = MathematicalProgram()
-    z = prog.NewContinuousVariables(lay.size, "z")
+    size = lay.size + (end_phase is not None)          # the free end phase is the last variable
+    z = prog.NewContinuousVariables(size, "z")
     t_start = time.perf_counter()
 
     def check_time():
@@ -172,7 +187,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     def defects(zv):
         check_time()
         val = np.empty(n_def)
-        jac = np.zeros((n_def, lay.size))
+        jac = np.zeros((n_def, size))
         r = 0
         for s, (X, U, T) in enumerate(lay.unpack(zv)):
             d, J, _ = _segment_defects(sys, X, U, T)
@@ -236,6 +251,13 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         prog.AddBoundingBoxConstraint(x_start, x_start, z[lay.x_idx[0][0]])
     if x_end is not None:
         prog.AddBoundingBoxConstraint(x_end, x_end, z[lay.x_idx[-1][-1]])
+    if end_phase is not None:
+        def on_curve(zv):
+            xc, dxc = end_phase.curve(float(zv[n]))
+            return zv[:n] - xc, np.hstack([np.eye(n), -np.asarray(dxc, float)[:, None]])
+        prog.AddConstraint(autodiff_constraint(on_curve), np.zeros(n), np.zeros(n),
+                           np.concatenate([z[lay.x_idx[-1][-1]], z[-1:]]))
+        prog.AddBoundingBoxConstraint(end_phase.lo, end_phase.hi, z[-1])
     for s in range(nseg):
         U_vars = z[lay.u_idx[s]].ravel()
         N = lay.knots[s]
@@ -252,7 +274,7 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
 
     def cost(zv):
         val = 0.0
-        grad = np.zeros(lay.size)
+        grad = np.zeros(size)
         for s, (X, U, T) in enumerate(lay.unpack(zv)):
             N = X.shape[0]
             w = np.full(N, 1.0); w[0] = w[-1] = 0.5
@@ -270,7 +292,9 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
 
     def initial_guess(variant: int) -> np.ndarray:
         vrng = np.random.default_rng([guess_seed, variant])
-        z0 = np.zeros(lay.size)
+        z0 = np.zeros(size)
+        if end_phase is not None:
+            z0[-1] = end_phase.guess
         if guess is not None and variant == 0:
             for s, seg in enumerate(guess.segments[:nseg]):
                 tq = np.linspace(seg.t0, seg.tf, lay.knots[s])
@@ -280,7 +304,8 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
                 z0[lay.T_idx[s]] = np.clip(seg.tf - seg.t0, *opt.duration_bounds)
             return z0
         xa = x_start if x_start is not None else (x_end if x_end is not None else np.zeros(n))
-        xb = x_end if x_end is not None else xa
+        xb = x_end if x_end is not None else (
+            end_phase.curve(end_phase.guess)[0] if end_phase is not None else xa)
         total = sum(lay.knots)
         line = xa + np.linspace(0.0, 1.0, total)[:, None] * (xb - xa)
         lo, hi = opt.duration_bounds
@@ -342,8 +367,11 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             continue
         zs = res.GetSolution(z)
         traj = _to_trajectory(sys, lay, zs)
+        info = {"attempt": i}
+        if end_phase is not None:
+            info["end_phase"] = float(zs[-1])
         return CollocationResult(True, traj, float(res.get_optimal_cost()), name, last_status,
-                                 time.perf_counter() - t_start, {"attempt": i})
+                                 time.perf_counter() - t_start, info)
     return CollocationResult(False, None, solver=used, status=last_status,
                              wall_time_s=time.perf_counter() - t_start)
 
