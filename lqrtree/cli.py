@@ -80,7 +80,7 @@ def parse_vector(text: str, n: int, what: str = "--x0") -> np.ndarray:
 def _parser() -> argparse.ArgumentParser:
     from . import __version__
     from .systems import SYSTEMS
-    from .verification import VERIFIERS
+    from .funnels.verifiers import VERIFIERS
     p = _Parser(prog="lqrtree", description="Feedback motion planning with LQR-trees.")
     p.add_argument("--version", action="version", version=f"lqrtree {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)

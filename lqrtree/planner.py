@@ -23,6 +23,7 @@ import numpy as np
 
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
+from .funnels.verifiers import get_verifier
 from .stopping import NEVER, StopCondition
 from .systems import System, get_system
 from .trajectory import Segment, Trajectory
@@ -101,26 +102,20 @@ class Extension:
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
                   rng: np.random.Generator, stop: StopCondition = NEVER) -> np.ndarray:
-    if opts.verifier == "sampling":
-        return ver.sampling_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
-    if opts.verifier == "simulation":
-        if _falsifies(sys, opts):
-            # falsified later by the samples it holds (see BuildOptions.tree_falsification)
-            rho = np.full(len(sol.t), opts.verifier_options.sim_rho_init)
-            rho[-1] = rho_final
-            return rho
-        return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
-    if opts.verifier == "sos":
-        from .sos import sos_rho
-        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng, abort=stop)
-    raise ValueError(f"unknown verifier {opts.verifier!r}")
+    """rho on one branch's grid by the build's verifier (:func:`lqrtree.funnels.verifiers.get_verifier`)."""
+    if _falsifies(sys, opts):
+        # falsified later by the samples it holds (see BuildOptions.tree_falsification)
+        rho = np.full(len(sol.t), opts.verifier_options.sim_rho_init)
+        rho[-1] = rho_final
+        return rho
+    return get_verifier(opts.verifier).branch(sys, sol, rho_final, opts.verifier_options, rng, stop)
 
 
 def _falsifies(sys: System, opts: BuildOptions) -> bool:
     # not on walkers: measured (seed 0, 600 s, 203 nodes), 2 of 961 samples reached the cycle under
     # the tree and 1000 evaluation states gave success 0.002 against 0.124 for the gait's own
     # controller: large fresh funnels around a gait take every state off it
-    return opts.verifier == "simulation" and opts.tree_falsification and not sys.hybrid
+    return get_verifier(opts.verifier).falsifies_by_tree and opts.tree_falsification and not sys.hybrid
 
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
@@ -139,14 +134,7 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
                           verifier=opts.verifier).tree()
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
-    vo = opts.verifier_options
-    if opts.verifier == "sampling":
-        rho = ver.sampling_goal_rho(sys, xg, ug, S, K, vo, rng)
-    elif opts.verifier == "simulation":
-        rho = ver.simulation_goal_rho(sys, xg, ug, S, K, vo, rng)
-    else:
-        from .sos import sos_goal_rho
-        rho = sos_goal_rho(sys, xg, ug, S, K, vo)
+    rho = get_verifier(opts.verifier).goal(sys, xg, ug, S, K, opts.verifier_options, rng)
     two = lambda a: np.stack([a, a])
     sol = GridSolution(np.array([0.0, 1.0]), two(xg), two(ug), np.zeros((2, sys.n)), two(S),
                        np.zeros((2, sys.n, sys.n)), two(K))
@@ -359,7 +347,7 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
                                      (vo.rho_floor, 1e3 * float(rhos[i + 1][0])),
                                      piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng, stop),
-                                     sos_jump=opts.verifier == "sos", stop=stop)
+                                     jump_ok=get_verifier(opts.verifier).jump_ok, stop=stop)
     except Exception as exc:
         tm["verify"] = time.perf_counter() - t
         return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
@@ -442,8 +430,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`)."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
-    if opts.verifier not in ver.VERIFIERS:
-        raise ValueError(f"unknown verifier {opts.verifier!r} (choose from {', '.join(ver.VERIFIERS)})")
+    get_verifier(opts.verifier)          # an unknown name is an error before any work
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
     rng = np.random.default_rng(opts.seed)

@@ -20,9 +20,6 @@ from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_d
 from .stopping import NEVER, StopCondition
 from .systems.base import System
 
-VERIFIERS = ("sampling", "simulation", "sos")
-
-
 @dataclass
 class VerifierOptions:
     """Documented defaults of the verifiers."""
@@ -298,13 +295,15 @@ def sos_jump_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution,
 
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
                opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
-               piece_rho=None, sos_jump: bool = False, stop: StopCondition = NEVER) -> np.ndarray:
+               piece_rho=None, jump_ok=None, stop: StopCondition = NEVER) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
     found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
     the planner passes the build's verifier), passes the impact check into B's funnel.
     ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized).
-    ``sos_jump``: the SoS jump condition (:func:`sos_jump_ok`) first; the rollouts through the
-    real strike then guard what it does not cover (strikes later than the nominal's).
+    ``jump_ok(sys, A, rhoA, B, rhoB, opt)``: the verifier's own jump condition, checked first
+    (:meth:`lqrtree.funnels.verifiers.Verifier.jump_ok`; the ``sos`` verifier's is
+    :func:`sos_jump_ok`); the rollouts through the real strike then guard what it does not cover
+    (strikes later than the nominal's).
     Raises :class:`lqrtree.stopping.Stopped` between levels once ``stop`` holds."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
@@ -320,7 +319,7 @@ def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray |
             return None
         if not rA[0] > opt.rho_floor:
             return None
-        if sos_jump and not sos_jump_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt):
+        if jump_ok is not None and not jump_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt):
             return None
         return rA if impact_window_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt, rng) else None
 

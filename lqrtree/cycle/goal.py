@@ -7,9 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control import GridSolution
+from ..funnels.verifiers import get_verifier
 from ..systems.base import System
 from .basin import basin_shape, cycle_basin
-from .certificates import cycle_funnel, sos_return_map_level
+from .certificates import cycle_funnel
 from .gait import GaitOptions, LimitCycle, find_limit_cycle
 from .judge import cycle_tree
 from .riccati import cycle_shape, periodic_tvlqr
@@ -39,8 +40,9 @@ class GoalCycle:
 def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=None, seed: int = 0,
                verifier: str | None = None) -> GoalCycle:
     """Everything the tree needs of its goal: the gait, its controller (Alg. 1), its certified
-    core (:func:`cycle_funnel`; with ``verifier="sos"`` also :func:`sos_return_map_level`, the
-    core's level the smaller of the two) and its basin (:func:`cycle_basin`)."""
+    core (:func:`cycle_funnel`, then the verifier's own :meth:`~lqrtree.funnels.verifiers.Verifier.cycle_core`:
+    with ``verifier="sos"`` also :func:`~.certificates.sos_return_map_level`, the core's level the
+    smaller of the two) and its basin (:func:`cycle_basin`)."""
     from ..verification import VerifierOptions
     gait = gait or GaitOptions()
     vo = verifier_options or VerifierOptions()
@@ -50,11 +52,7 @@ def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options=No
     rng = np.random.default_rng([seed, 17])
     rho_core, finfo = cycle_funnel(sys, shaped, vo, rng)
     level = float(rho_core[0])
-    if verifier == "sos":
-        level, sinfo = sos_return_map_level(sys, sol, shaped.S[0], level, vo)
-        if not level > 0:
-            raise RuntimeError("SoS certifies no level of the cycle's return map")
-        finfo = dict(finfo, level=level, sos=sinfo, verifier="return-map sampling and sos (return map)")
+    level, finfo = get_verifier(verifier or "sampling").cycle_core(sys, sol, shaped.S[0], level, vo, finfo)
     core = (shaped.S, level)
     basin = basin_shape(sys, sol)
     rho, binfo = cycle_basin(sys, basin, core, rng)
