@@ -24,6 +24,7 @@ import numpy as np
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
 from .funnels.verifiers import get_verifier
+from .integrate import rk4_step
 from .stopping import NEVER, StopCondition
 from .systems import System, get_system
 from .trajectory import Segment, Trajectory
@@ -172,18 +173,14 @@ def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray
     for k in range(G - 1):
         h = sol.t[k + 1] - sol.t[k]
 
-        def fcl(xx, a):
+        def control(xx, a):
             x0 = (1 - a) * sol.x0[k] + a * sol.x0[k + 1]
             u0 = (1 - a) * sol.u0[k] + a * sol.u0[k + 1]
             Kk = (1 - a) * sol.K[k] + a * sol.K[k + 1]
-            u = sys.saturate(u0 - Kk @ sys.wrap(xx - x0))
-            return sys.f(xx, u), u
+            return sys.saturate(u0 - Kk @ sys.wrap(xx - x0))
 
-        k1, U[k] = fcl(x, 0.0)
-        k2, _ = fcl(x + 0.5 * h * k1, 0.5)
-        k3, _ = fcl(x + 0.5 * h * k2, 0.5)
-        k4, _ = fcl(x + h * k3, 1.0)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        U[k] = control(x, 0.0)
+        x = rk4_step(lambda xx, a: sys.f(xx, control(xx, a)), x, h)
         X[k + 1] = x
     U[-1] = sys.saturate(sol.u0[-1] - sol.K[-1] @ sys.wrap(X[-1] - sol.x0[-1]))
     miss = sys.wrap(X[-1] - target)

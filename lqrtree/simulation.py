@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .integrate import rk4_step
 from .systems.base import System
 
 
@@ -27,12 +28,9 @@ class Rollout:
 
 
 def _rk4(sys: System, x: np.ndarray, u: np.ndarray, h) -> np.ndarray:
+    """One RK4 step per row with the input held (h: one length, or one per row)."""
     h = np.asarray(h)[..., None] if np.ndim(h) else h
-    k1 = sys.f(x, u)
-    k2 = sys.f(x + 0.5 * h * k1, u)
-    k3 = sys.f(x + 0.5 * h * k2, u)
-    k4 = sys.f(x + h * k3, u)
-    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return rk4_step(lambda xx, s: sys.f(xx, u), x, h)
 
 
 def _crossing(sys: System, xa: np.ndarray, ua: np.ndarray, glo: np.ndarray, ghi: np.ndarray,

@@ -17,6 +17,7 @@ import numpy as np
 
 from .control import GridSolution
 from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_directions
+from .integrate import rk4_step
 from .stopping import NEVER, StopCondition
 from .systems.base import System
 
@@ -154,11 +155,7 @@ def _rollout_branch(sys: System, sol: GridSolution, X: np.ndarray, k0: np.ndarra
             u = sys.saturate(u0 - sys.wrap(xx - x0) @ Kk.T)
             return sys.f(xx, u)
 
-        k1 = fcl(xa, 0.0)
-        k2 = fcl(xa + 0.5 * h * k1, 0.5)
-        k3 = fcl(xa + 0.5 * h * k2, 0.5)
-        k4 = fcl(xa + h * k3, 1.0)
-        x[active] = xa + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x[active] = rk4_step(fcl, xa, h)
         out[active, k + 1] = x[active]
     return out
 
@@ -202,15 +199,16 @@ def simulation_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarr
     slow = float(np.max(np.linalg.eigvals(A - B @ K).real))
     horizon = opt.goal_horizon_s if slow >= 0 else max(opt.goal_horizon_s, 8.0 / -slow)
     steps = int(horizon / dt)
+
+    def fcl(xx, s):
+        return sys.f(xx, sys.saturate(u0 - sys.wrap(xx - x0) @ K.T))
+
     for _ in range(opt.sim_rounds):
         X = x0 + ellipsoid_samples(S, rho, opt.sim_samples, rng)
         V0 = np.einsum("bi,ij,bj->b", X - x0, S, X - x0)
         x = X.copy()
         for _ in range(steps):
-            def fcl(xx):
-                return sys.f(xx, sys.saturate(u0 - sys.wrap(xx - x0) @ K.T))
-            k1 = fcl(x); k2 = fcl(x + 0.5 * dt * k1); k3 = fcl(x + 0.5 * dt * k2); k4 = fcl(x + dt * k3)
-            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4_step(fcl, x, dt)
         d = sys.wrap(x - x0)
         Vf = np.einsum("bi,ij,bj->b", d, S, d)
         # converged: ended well inside, at a small fraction of where it started

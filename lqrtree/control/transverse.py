@@ -36,6 +36,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
 
+from ..integrate import rk4_step
 from ..systems.base import System
 from .tvlqr import GridSolution
 
@@ -339,14 +340,9 @@ def periodic_riccati(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
             P = S[k + 1]
             for j in range(substeps):
                 a1, a0 = (substeps - j) / substeps, (substeps - j - 1) / substeps
-                A1, B1, Q1 = at(k, a1)
-                Am, Bm, Qm = at(k, 0.5 * (a0 + a1))
-                A0, B0, Q0 = at(k, a0)
-                k1 = _riccati_rhs(P, A1, B1, Q1, Rinv)
-                k2 = _riccati_rhs(P - 0.5 * hs * k1, Am, Bm, Qm, Rinv)
-                k3 = _riccati_rhs(P - 0.5 * hs * k2, Am, Bm, Qm, Rinv)
-                k4 = _riccati_rhs(P - hs * k3, A0, B0, Q0, Rinv)
-                P = P - hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                # backwards: the step's start is the interval's later end
+                ABQ = {0.0: at(k, a1), 0.5: at(k, 0.5 * (a0 + a1)), 1.0: at(k, a0)}
+                P = rk4_step(lambda P, s: _riccati_rhs(P, *ABQ[s], Rinv), P, -hs)
                 P = 0.5 * (P + P.T)
             S[k] = P
         return S
@@ -413,13 +409,8 @@ def closed_loop_form(L: "TransverseLQR", decay: float = 1.0, QV: np.ndarray | No
 
 def _expm_step(A0, A1, h):
     """Transition matrix of x' = A(t) x over one grid interval (RK4 with A linear in between)."""
-    n = len(A0)
-    Am = 0.5 * (A0 + A1)
-    k1 = A0
-    k2 = Am @ (np.eye(n) + 0.5 * h * k1)
-    k3 = Am @ (np.eye(n) + 0.5 * h * k2)
-    k4 = A1 @ (np.eye(n) + h * k3)
-    return np.eye(n) + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    A = {0.0: A0, 0.5: 0.5 * (A0 + A1), 1.0: A1}
+    return rk4_step(lambda P, s: A[s] @ P, np.eye(len(A0)), h)
 
 
 def transverse_law(L: TransverseLQR, sys: System, X: np.ndarray, tau: np.ndarray) -> np.ndarray:

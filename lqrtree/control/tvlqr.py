@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
+from ..integrate import rk4_step
 from ..systems.base import System
 from ..trajectory import Segment, Trajectory
 
@@ -61,11 +62,8 @@ def _riccati_inner(sys: System, seg: Segment, S1: np.ndarray, t0: float, t1: flo
     h = (t1 - t0) / steps
     S = S1
     for i in range(steps):
-        k1 = _riccati_rhs(S, A[i], B[i], Q, Rinv)
-        k2 = _riccati_rhs(S - 0.5 * h * k1, Am[i], Bm[i], Q, Rinv)
-        k3 = _riccati_rhs(S - 0.5 * h * k2, Am[i], Bm[i], Q, Rinv)
-        k4 = _riccati_rhs(S - h * k3, A[i + 1], B[i + 1], Q, Rinv)
-        S = S - h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        AB = {0.0: (A[i], B[i]), 0.5: (Am[i], Bm[i]), 1.0: (A[i + 1], B[i + 1])}
+        S = rk4_step(lambda P, s: _riccati_rhs(P, *AB[s], Q, Rinv), S, -h)
         S = 0.5 * (S + S.T)
     return S
 
@@ -97,11 +95,9 @@ def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None
         if h * lam > _RK4_STIFF:
             S[k] = _riccati_inner(sys, seg, Sk, t[k], t[k + 1], int(np.ceil(h * lam)), Q, Rinv)
             continue
-        k1 = _riccati_rhs(Sk, A[k + 1], B[k + 1], Q, Rinv)
-        k2 = _riccati_rhs(Sk - 0.5 * h * k1, Am[k], Bm[k], Q, Rinv)
-        k3 = _riccati_rhs(Sk - 0.5 * h * k2, Am[k], Bm[k], Q, Rinv)
-        k4 = _riccati_rhs(Sk - h * k3, A[k], B[k], Q, Rinv)
-        Sn = Sk - h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        # backwards: the step's start is the interval's later end
+        AB = {0.0: (A[k + 1], B[k + 1]), 0.5: (Am[k], Bm[k]), 1.0: (A[k], B[k])}
+        Sn = rk4_step(lambda P, s: _riccati_rhs(P, *AB[s], Q, Rinv), Sk, -h)
         S[k] = 0.5 * (Sn + Sn.T)
     Bt = np.swapaxes(B, -1, -2)
     K = Rinv @ Bt @ S

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..control import GridSolution, jump_matrix, tvlqr_segment
+from ..integrate import rk4_step
 from ..systems.base import System
 from .gait import GaitOptions, LimitCycle
 
@@ -66,10 +67,8 @@ def cycle_shape(sys: System, sol: GridSolution, jump: str = "saltation", decay: 
         out = [P]
         for k in range(G - 1):
             M0, M1 = Acl[k], Acl[k + 1]
-            Mm = 0.5 * (M0 + M1)
-            k1 = rhs(P, M0); k2 = rhs(P + 0.5 * h * k1, Mm)
-            k3 = rhs(P + 0.5 * h * k2, Mm); k4 = rhs(P + h * k3, M1)
-            P = P + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            M = {0.0: M0, 0.5: 0.5 * (M0 + M1), 1.0: M1}      # linear along the interval
+            P = rk4_step(lambda P, s: rhs(P, M[s]), P, h)
             out.append(P)
         new = J @ P @ J.T + Wt
         change = np.linalg.norm(new - P0) / np.linalg.norm(P0)
