@@ -31,7 +31,7 @@ from common import RESULTS, git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.control import tvlqr  # noqa: E402
 from lqrtree.evaluation import default_horizon, goal_success, rollouts  # noqa: E402
-from lqrtree.planner import _advance, _snapshot, _tree_guess, goal_tree  # noqa: E402
+from lqrtree.planner import advance, snapshot, tree_guess, goal_tree  # noqa: E402
 from lqrtree.policy import BatchPolicy  # noqa: E402
 from lqrtree.simulation import simulate  # noqa: E402
 from lqrtree.trajopt import CollocationOptions, collocate  # noqa: E402
@@ -67,21 +67,21 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
     behind allowed): one record per target tried, with the TVLQR along the trajectory (``sols``)
     where one was found."""
     sys_ = goal.system
-    links = _snapshot(goal)[4]
+    links = snapshot(goal)[4]
     j = goal.nearest(x)
     co = replace(CollocationOptions(**sys_.collocation_defaults), retries=restarts)
     rng = np.random.default_rng(seed)
     t_end = time.perf_counter() + time_limit
     out, tried = [], set()
     for lead in leads:
-        target, path, strikes = _advance(links, j, lead, max_impacts=2)
+        target, path, strikes = advance(links, j, lead, max_impacts=2)
         left = t_end - time.perf_counter()
         if target in tried or left <= 0:
             continue
         tried.add(target)
         res = collocate(sys_, x, links["x0"][target], impacts=strikes, rng=rng,
                         options=replace(co, timeout_s=min(co.timeout_s, left)),
-                        guess=_tree_guess(sys_, links, path, x),
+                        guess=tree_guess(sys_, links, path, x),
                         extra_constraints=None if backward else forward_strikes)
         segs = res.trajectory.segments if res.success else []
         out.append({"lead": lead, "strikes": strikes, "target": int(target), "status": res.status,

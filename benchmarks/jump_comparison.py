@@ -46,7 +46,7 @@ for jump in ("saltation", "reset"):
     roll = simulate(walker, pol, X, round((2 * w) * h / dt) * dt, dt)
     xe = roll.x[:, -1]
     pol(roll.t[-1], xe)
-    i0, i1, a, x0 = pol._nominal(roll.t[-1] + pol.offset)
+    i0, i1, a, x0 = pol.nominal(roll.t[-1] + pol.offset)
     d = xe - x0
     ratio = np.einsum("bi,bij,bj->b", d, tree.flat()["S"][i0], d) / level
     eig = np.linalg.eigvalsh(sol.S)

@@ -25,7 +25,7 @@ from matplotlib.collections import PolyCollection  # noqa: E402
 
 from lqrtree.control import lqr, tvlqr  # noqa: E402
 from lqrtree.planner import BuildOptions, goal_tree, verify_branch  # noqa: E402
-from lqrtree.plots import _slice_polygons  # noqa: E402
+from lqrtree.plots import slice_polygons  # noqa: E402
 from lqrtree.systems import Pendulum  # noqa: E402
 from lqrtree.trajopt import collocate  # noqa: E402
 from lqrtree.verification import end_set_hits  # noqa: E402
@@ -88,7 +88,7 @@ fig, ax = plt.subplots(figsize=(7, 5.5))
 for v, color in zip(verifiers, ("tab:blue", "tab:orange", "tab:green")):
     keep = np.nonzero(rhos[v] > 0)[0][::2]
     if len(keep):
-        polys = _slice_polygons(sol.S[keep], rhos[v][keep], sol.x0[keep], 0, 1)
+        polys = slice_polygons(sol.S[keep], rhos[v][keep], sol.x0[keep], 0, 1)
         ax.add_collection(PolyCollection(list(polys), facecolors="none", edgecolors=color, alpha=0.5, lw=0.6))
     ax.plot([], [], color=color, label=v)
 ax.plot(sol.x0[:, 0], sol.x0[:, 1], "k-", lw=1.5, label="nominal")

@@ -241,7 +241,7 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     return Extension(True, Outcome.ADDED, [sols[0]], [r], int(rows[j]), tm)
 
 
-def _snapshot(tree: Tree):
+def snapshot(tree: Tree):
     fl = tree.flat()
     rows = np.nonzero(fl["rho"] > 0)[0]
     snap = (fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows)
@@ -256,7 +256,7 @@ def _snapshot(tree: Tree):
     return snap + (links,)
 
 
-def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
+def advance(links: dict, row: int, lead: float, max_impacts: int = 1):
     """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed
     piece by piece, impacts crossed), stopping early rather than crossing a second impact."""
     offs = links["offsets"]
@@ -281,7 +281,7 @@ def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
         piece = nxt
 
 
-def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
+def tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
     """An initial guess that walks: the tree's own motion along ``path`` (one segment per piece
     passed), offset by the sample's deviation fading out over the first segment."""
     segs, t0 = [], 0.0
@@ -316,11 +316,11 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     tried, res, target = set(), None, -1
     t = time.perf_counter()
     for lead in opts.leads_s:
-        target, path, impacts = _advance(links, j, lead)
+        target, path, impacts = advance(links, j, lead)
         if target in tried or links["rho"][target] <= 0:
             continue                     # the tree ends before this lead, or outside its funnels
         tried.add(target)
-        guess = _tree_guess(sys, links, path, x_s)
+        guess = tree_guess(sys, links, path, x_s)
         res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
                         rng=rng, guess=guess, abort=stop)
         if res.success or stop():
@@ -512,7 +512,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
                 batch.append((x_s, [opts.seed, rep.samples]))
             if not batch:
                 continue
-            snap = _snapshot(tree)
+            snap = snapshot(tree)
             links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
             results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
                                stop=stop)

@@ -13,7 +13,7 @@ from .tree import Tree  # noqa: E402
 _CIRCLE = np.stack([np.cos(np.linspace(0, 2 * np.pi, 48)), np.sin(np.linspace(0, 2 * np.pi, 48))], 1)
 
 
-def _slice_polygons(S: np.ndarray, rho: np.ndarray, x0: np.ndarray, i: int, j: int) -> np.ndarray:
+def slice_polygons(S: np.ndarray, rho: np.ndarray, x0: np.ndarray, i: int, j: int) -> np.ndarray:
     """Ellipse slices {xbar: xbar_ij' S_ij xbar_ij <= rho, other coordinates nominal}: (G, 48, 2)."""
     Sij = S[:, [i, j]][:, :, [i, j]]
     L = np.linalg.cholesky(Sij)
@@ -67,7 +67,7 @@ def draw_funnels(ax, tree: Tree, i: int, j: int, color="tab:blue", alpha=0.12, s
         keep = np.nonzero(p.rho > 0)[0][::stride]
         if len(keep) == 0:
             continue
-        poly = _slice_polygons(p.sol.S[keep], p.rho[keep], p.sol.x0[keep], i, j)
+        poly = slice_polygons(p.sol.S[keep], p.rho[keep], p.sol.x0[keep], i, j)
         for c in _copies(sys, poly, i, j):
             polys.extend(c)
         lines.extend(_copies(sys, p.sol.x0[:, [i, j]], i, j))
@@ -165,7 +165,7 @@ def plot_cycle(sys, sol, rho, path: str, title: str = "") -> None:
     for (i, j), color in zip(sys.phase_planes, ("tab:red", "tab:blue")):
         keep = np.nonzero(rho > 0)[0]
         if len(keep):
-            poly = _slice_polygons(sol.S[keep], rho[keep], sol.x0[keep], i, j)
+            poly = slice_polygons(sol.S[keep], rho[keep], sol.x0[keep], i, j)
             ax.add_collection(PolyCollection(list(poly), facecolors="0.5", edgecolors="none", alpha=0.25))
         ax.plot(sol.x0[:, i], sol.x0[:, j], color=color, lw=2, label=sys.state_names[i].replace("theta_", ""))
         ax.plot(sol.x0[::4, i], sol.x0[::4, j], ".", color=color, ms=4)

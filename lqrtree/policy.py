@@ -166,6 +166,16 @@ class BatchPolicy:
             self.offset[idx] = self.t0[p_next] - t_imp
         self.piece[idx] = p_next
 
+    def resync_one(self, piece: int, offset: float, t_prev: float, x_prev: np.ndarray,
+                   u_prev: np.ndarray, t: float, x: np.ndarray) -> tuple[int, float]:
+        """One closed loop's handover at the expected impact seen between its sample (t_prev,
+        x_prev, input u_prev) and (t, x): its (piece, clock offset) after it, as :meth:`__call__`
+        enters the post-impact piece (the policy's loops become this one)."""
+        self.piece, self.offset, self.t_prev = np.array([piece]), np.array([offset]), np.array([t_prev])
+        self.x_prev, self.u_prev = x_prev[None], u_prev[None]
+        self._resync(np.array([0]), np.array([t]), x[None])
+        return int(self.piece[0]), float(self.offset[0])
+
     def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
         """Start each closed loop on the given flat rows (instead of looking the state up)."""
         self.piece = self.fl["piece"][rows].copy()
@@ -189,7 +199,7 @@ class BatchPolicy:
         try:
             p = self.piece
             for _ in range(2):
-                i0, i1, a, x0 = self._nominal(tau)
+                i0, i1, a, x0 = self.nominal(tau)
                 xd = (1 - a)[:, None] * fl["xd0"][i0] + a[:, None] * fl["xd0"][i1]
                 S = fl["S"][r]
                 d = self.sys.wrap(X - x0)
@@ -199,7 +209,9 @@ class BatchPolicy:
             self.piece = keep
         return tau
 
-    def _interp(self, tau: np.ndarray):
+    def rows_at(self, tau: np.ndarray):
+        """Per closed loop, the flat rows (i0, i1) around its clock ``tau`` on its piece and the
+        weight a in [0, 1] between them (clamped to the piece's grid)."""
         p = self.piece
         g = (tau - self.t0[p]) / self.h[p]
         g0 = np.clip(np.floor(g).astype(int), 0, np.maximum(self.G[p] - 2, 0))
@@ -209,12 +221,12 @@ class BatchPolicy:
         i1 = np.minimum(i0 + 1, self.fl["offsets"][p + 1] - 1)
         return i0, i1, a
 
-    def _nominal(self, tau: np.ndarray):
+    def nominal(self, tau: np.ndarray):
         """Rows, weight and nominal state at clock ``tau``; beyond a piece's ends the nominal is
         extended along its end velocity (an impact that comes late or early is then tracked
         against the pre-impact motion continued, or the post-impact motion started earlier, which
         is what the saltation matrix linearises)."""
-        i0, i1, a = self._interp(tau)
+        i0, i1, a = self.rows_at(tau)
         p = self.piece
         beyond = tau - np.clip(tau, self.t0[p], self.tf[p])
         end = np.where(beyond > 0, i1, i0)
@@ -255,7 +267,7 @@ class BatchPolicy:
             self.piece[done] = self.next_piece[p]
         tau = t + self.offset
         fl = self.fl
-        i0, i1, a, x0 = self._nominal(tau)
+        i0, i1, a, x0 = self.nominal(tau)
         a2 = a[:, None]
         d = self.sys.wrap(X - x0)
         S = fl["S"][i0]
@@ -275,7 +287,7 @@ class BatchPolicy:
                 self.piece[idx] = fl["piece"][r[holds]]
                 self.offset[idx] = fl["t"][r[holds]] - t[idx]
                 tau = t + self.offset
-                i0, i1, a, x0 = self._nominal(tau)
+                i0, i1, a, x0 = self.nominal(tau)
                 a2 = a[:, None]
                 d = self.sys.wrap(X - x0)
         K = (1 - a2[..., None]) * fl["K"][i0] + a2[..., None] * fl["K"][i1]
@@ -284,7 +296,7 @@ class BatchPolicy:
             # middle of that interval (taken as long as the last one), not of its start; this
             # takes the O(dt) lag of a zero-order hold off the nominal (measured on the gait at
             # 1 kHz: V after one step of the nominal 4e-3 without, far below with)
-            j0, j1, b = self._interp(tau + self.feedforward_lead * hold)
+            j0, j1, b = self.rows_at(tau + self.feedforward_lead * hold)
             u0 = (1 - b[:, None]) * fl["u0"][j0] + b[:, None] * fl["u0"][j1]
         else:
             u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
@@ -346,7 +358,7 @@ class TreeController:
 
     def _grid(self, p: int, tau: float) -> tuple[int, int, float]:
         """Flat rows around clock ``tau`` on piece p and the weight between them (clamped to the
-        piece, as BatchPolicy._interp)."""
+        piece, as BatchPolicy.rows_at)."""
         b = self._b
         G = b.G[p]
         if G > 1:
@@ -380,7 +392,7 @@ class TreeController:
                   + (-2 * a3 + 3 * a2) * fl["x0"][i1] + (a3 - a2) * hp * fl["xd0"][i1])
         else:
             x0 = fl["x0"][i0]
-        if tau > b.tf[p]:                       # nominal extended as in BatchPolicy._nominal
+        if tau > b.tf[p]:                       # nominal extended as in BatchPolicy.nominal
             x0 = x0 + (tau - b.tf[p]) * fl["xd0"][i1]
         elif tau < b.t0[p]:
             x0 = x0 + (tau - b.t0[p]) * fl["xd0"][i0]
@@ -400,10 +412,8 @@ class TreeController:
             if self._p >= 0 and b.sys.impact_detected(self._x_prev, x):
                 if b.impact[self._p]:
                     # the batch policy's re-synchronisation, on a one-element batch
-                    b.piece, b.offset, b.t_prev = np.array([self._p]), np.array([self._offset]), np.array([self._t_prev])
-                    b.x_prev, b.u_prev = self._x_prev[None], self._u_prev[None]
-                    b._resync(np.array([0]), np.array([t]), x[None])
-                    self._p, self._offset = int(b.piece[0]), float(b.offset[0])
+                    self._p, self._offset = b.resync_one(self._p, self._offset, self._t_prev, self._x_prev,
+                                                         self._u_prev, t, x)
                 else:
                     self._p = -1
             self._x_prev = x.copy()

@@ -25,7 +25,7 @@ class SosFailure(RuntimeError):
 # small numeric polynomial algebra (dense coefficient vectors over graded monomials)
 # ==========================================================================================
 @functools.lru_cache(maxsize=None)
-def _exponents(nv: int, dmin: int, dmax: int) -> tuple[tuple[int, ...], ...]:
+def exponents(nv: int, dmin: int, dmax: int) -> tuple[tuple[int, ...], ...]:
     """Exponent tuples of the monomials in nv variables of degree dmin..dmax, graded order."""
     out = []
     for d in range(dmin, dmax + 1):
@@ -38,15 +38,15 @@ def _exponents(nv: int, dmin: int, dmax: int) -> tuple[tuple[int, ...], ...]:
 
 
 @functools.lru_cache(maxsize=None)
-def _space(nv: int, D: int) -> dict:
+def space(nv: int, D: int) -> dict:
     """Index of every monomial of degree <= D."""
-    return {e: i for i, e in enumerate(_exponents(nv, 0, D))}
+    return {e: i for i, e in enumerate(exponents(nv, 0, D))}
 
 
 @functools.lru_cache(maxsize=None)
 def _tensor_index(nv: int, d: int, D: int) -> np.ndarray:
     """For every index tuple of an order-d tensor (raveled), the monomial it multiplies."""
-    sp = _space(nv, D)
+    sp = space(nv, D)
     idx = np.empty(nv ** d, dtype=np.int64)
     for flat, tup in enumerate(itertools.product(range(nv), repeat=d)):
         e = [0] * nv
@@ -56,10 +56,10 @@ def _tensor_index(nv: int, d: int, D: int) -> np.ndarray:
     return idx
 
 
-def _tensor_coeffs(H: np.ndarray, D: int) -> np.ndarray:
+def tensor_coeffs(H: np.ndarray, D: int) -> np.ndarray:
     """Coefficients (over monomials of degree <= D) of the form sum H[i1..id] w_i1 ... w_id."""
     nv = H.shape[0] if H.ndim else 1
-    size = len(_space(nv, D))
+    size = len(space(nv, D))
     if H.ndim == 0:
         c = np.zeros(size)
         c[0] = float(H)
@@ -68,12 +68,12 @@ def _tensor_coeffs(H: np.ndarray, D: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=None)
-def _gram_map(nv: int, dmin: int, dmax: int, D: int) -> tuple[np.ndarray, int]:
+def gram_map(nv: int, dmin: int, dmax: int, D: int) -> tuple[np.ndarray, int]:
     """Matrix mapping the upper-triangular entries of a Gram matrix Q over the monomials of degree
     dmin..dmax to the coefficients of m' Q m (over monomials of degree <= D)."""
-    basis = _exponents(nv, dmin, dmax)
+    basis = exponents(nv, dmin, dmax)
     s = len(basis)
-    sp = _space(nv, D)
+    sp = space(nv, D)
     iu, ju = np.triu_indices(s)
     M = np.zeros((len(sp), len(iu)))
     for col, (i, j) in enumerate(zip(iu, ju)):
@@ -86,9 +86,9 @@ def _gram_map(nv: int, dmin: int, dmax: int, D: int) -> tuple[np.ndarray, int]:
 @functools.lru_cache(maxsize=None)
 def _shift_table(nv: int, dmin: int, dmax: int, gD: int, D: int) -> np.ndarray:
     """T[a, k] = index of (monomial a of degree dmin..dmax) * (monomial k of degree <= gD)."""
-    basis = _exponents(nv, dmin, dmax)
-    gexp = _exponents(nv, 0, gD)
-    sp = _space(nv, D)
+    basis = exponents(nv, dmin, dmax)
+    gexp = exponents(nv, 0, gD)
+    sp = space(nv, D)
     T = np.empty((len(basis), len(gexp)), dtype=np.int64)
     for a, ea in enumerate(basis):
         for k, ek in enumerate(gexp):
@@ -96,41 +96,41 @@ def _shift_table(nv: int, dmin: int, dmax: int, gD: int, D: int) -> np.ndarray:
     return T
 
 
-def _times_fixed(h: np.ndarray, hD: int, nv: int, dmin: int, dmax: int, D: int) -> np.ndarray:
+def times_fixed(h: np.ndarray, hD: int, nv: int, dmin: int, dmax: int, D: int) -> np.ndarray:
     """Matrix of a -> h * a for a free polynomial a over monomials of degree dmin..dmax."""
     T = _shift_table(nv, dmin, dmax, hD, D)
-    M = np.zeros((len(_space(nv, D)), T.shape[0]))
+    M = np.zeros((len(space(nv, D)), T.shape[0]))
     hh = h[: T.shape[1]]
     cols = np.repeat(np.arange(T.shape[0]), T.shape[1])
     np.add.at(M, (T.ravel(), cols), np.tile(hh, T.shape[0]))
     return M
 
 
-def _gram_times_fixed(g: np.ndarray, gD: int, nv: int, dmin: int, dmax: int, D: int) -> np.ndarray:
+def gram_times_fixed(g: np.ndarray, gD: int, nv: int, dmin: int, dmax: int, D: int) -> np.ndarray:
     """Matrix mapping a Gram matrix's upper-triangular entries (basis degrees dmin..dmax) to the
     coefficients of (m' Q m) * g for a fixed polynomial g of degree <= gD."""
-    G, _ = _gram_map(nv, dmin, dmax, 2 * dmax)          # coefficients of m'Qm, degree <= 2 dmax
+    G, _ = gram_map(nv, dmin, dmax, 2 * dmax)          # coefficients of m'Qm, degree <= 2 dmax
     Tsh = _shift_table(nv, 0, 2 * dmax, gD, D)           # (monomial of m'Qm) * (monomial of g)
-    M = np.zeros((len(_space(nv, D)), G.shape[1]))
+    M = np.zeros((len(space(nv, D)), G.shape[1]))
     gg = g[: Tsh.shape[1]]
     for k in np.nonzero(gg)[0]:
         np.add.at(M, Tsh[:, k], gg[k] * G)
     return M
 
 
-def _squared_norm(n: int, D: int) -> np.ndarray:
+def squared_norm(n: int, D: int) -> np.ndarray:
     """Coefficients of w'w (over the monomials of degree <= D)."""
-    sp = _space(n, D)
+    sp = space(n, D)
     c = np.zeros(len(sp))
     for i in range(n):
         c[sp[tuple(2 if j == i else 0 for j in range(n))]] = 1.0
     return c
 
 
-def _linear_poly(c0: float, a: np.ndarray, D: int) -> np.ndarray:
+def linear_poly(c0: float, a: np.ndarray, D: int) -> np.ndarray:
     """Coefficients of c0 + a'w."""
     n = len(a)
-    c = np.zeros(len(_space(n, D)))
+    c = np.zeros(len(space(n, D)))
     c[0] = c0
     c[1:1 + n] = a
     return c
@@ -159,11 +159,11 @@ def _solver_chain(name: str):
 
 
 @functools.lru_cache(maxsize=8)
-def _chain_cached(name: str):
+def chain_cached(name: str):
     return tuple(_solver_chain(name))
 
 
-class _Sdp:
+class Sdp:
     """Linear equalities A z = b over blocks of free variables and PSD Gram matrices."""
 
     def __init__(self):

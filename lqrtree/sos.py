@@ -71,8 +71,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .control import GridSolution
-from .sdp import (SosFailure, _Sdp, _chain_cached, _exponents, _gram_map, _gram_times_fixed,
-                  _linear_poly, _space, _squared_norm, _tensor_coeffs, _times_fixed)
+from .sdp import (SosFailure, Sdp, chain_cached, exponents, gram_map, gram_times_fixed,
+                  linear_poly, space, squared_norm, tensor_coeffs, times_fixed)
 from .systems.base import System
 
 __all__ = ["SosFailure", "sos_rho", "sos_goal_rho", "sos_jump_bound", "taylor_closed_loop"]
@@ -229,7 +229,7 @@ def _vdot_coeffs(F: list[np.ndarray], S: np.ndarray, Sdot: np.ndarray | None, xd
         H = 2.0 * np.tensordot(TS, G, axes=([1], [0]))      # order j+1
         if j == 1 and Sdot is not None:
             H = H + T.T @ Sdot @ T
-        out.append(_tensor_coeffs(H, D))
+        out.append(tensor_coeffs(H, D))
     return out
 
 
@@ -276,30 +276,30 @@ def _modes(m: int, saturation: str):
 def _goal_program(n, regions, d, lam_deg, D, chain):
     """maximise rho s.t. V^d (V - rho) + lambda_r Vdot_r - sum sigma_rj g_rj SOS for every r.
     regions: list of (vdot coefficient vector (degree <= D), [g coefficient vectors], has_origin)."""
-    sp = _space(n, D)
+    sp = space(n, D)
     # (w'w)^d (w'w - 1): coefficients of (w'w)^(d+1) and (w'w)^d
-    ww = _squared_norm(n, D)
+    ww = squared_norm(n, D)
     def power(p, k):
         out = np.zeros(len(sp)); out[0] = 1.0
         for _ in range(k):
-            out = _times_fixed(p, 2, n, 0, D - 2, D) @ out[: len(_space(n, D - 2))]
+            out = times_fixed(p, 2, n, 0, D - 2, D) @ out[: len(space(n, D - 2))]
         return out
     Vd = power(ww, d)
     Vd1 = power(ww, d + 1)
-    sdp = _Sdp()
+    sdp = Sdp()
     rho = sdp.free(1)
     sdp.cost[rho] = np.array([-1.0])
     for vdot, gs, has_origin in regions:
-        lam = sdp.free(len(_exponents(n, 0, lam_deg)))
-        Mlam = _times_fixed(vdot, D - lam_deg, n, 0, lam_deg, D)
+        lam = sdp.free(len(exponents(n, 0, lam_deg)))
+        Mlam = times_fixed(vdot, D - lam_deg, n, 0, lam_deg, D)
         lo = 1 if has_origin else 0
-        Gm, s = _gram_map(n, lo, D // 2, D)
+        Gm, s = gram_map(n, lo, D // 2, D)
         Q = sdp.gram(s)
         blocks = {rho: -Vd[:, None], lam: Mlam, Q: -Gm}
         for g in gs:
             sdeg = (D - 1) // 2
-            sig = sdp.gram(len(_exponents(n, lo, sdeg)))
-            blocks[sig] = -_gram_times_fixed(g, 1, n, lo, sdeg, D)
+            sig = sdp.gram(len(exponents(n, lo, sdeg)))
+            blocks[sig] = -gram_times_fixed(g, 1, n, lo, sdeg, D)
         sdp.equal(blocks, -Vd1)
     z, why = sdp.solve(chain, rho)
     return (None, why) if z is None else (float(z[0]), None)
@@ -322,7 +322,7 @@ def sos_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: 
     Raises :class:`SosFailure` when nothing can be certified."""
     deg = int(getattr(opt, "sos_taylor_degree", 3))
     sat = getattr(opt, "sos_saturation", "regions")
-    chain = _chain_cached(getattr(opt, "sos_solver", "auto"))
+    chain = chain_cached(getattr(opt, "sos_solver", "auto"))
     lam_pref = int(getattr(opt, "sos_goal_multiplier_degree", deg + 1))
     x0, u0 = np.asarray(x0, float), np.asarray(u0, float)
     K = np.atleast_2d(np.asarray(K, float))
@@ -368,7 +368,7 @@ def sos_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray, K: 
             gl = _region_constraints(sys, forms, R, mode)
             if gl is None:
                 continue
-            gs = [_linear_poly(c0, a, 1) for c0, a in gl]
+            gs = [linear_poly(c0, a, 1) for c0, a in gl]
             regions.append((vdot(mode, D), gs, all(s == 0 for s in mode)))
         rho1, why1 = _goal_program(n, regions, d, lam_deg, D, chain)
         if rho1 is None or not rho1 > 0:
@@ -400,15 +400,15 @@ class _FunnelProgram:
         D = max(vdeg, self.lam_deg + 2)
         self.D = D + (D % 2)
         self.n = sys.n
-        self.chain = _chain_cached(getattr(opt, "sos_solver", "auto"))
+        self.chain = chain_cached(getattr(opt, "sos_solver", "auto"))
         self.models: dict[int, _KnotModel] = {}
         n, D = self.n, self.D
-        self.Gm, self.s = _gram_map(n, 0, D // 2, D)
+        self.Gm, self.s = gram_map(n, 0, D // 2, D)
         self.sdeg = (D - 2) // 2
-        sph = _squared_norm(n, D)                        # w'w - 1
+        sph = squared_norm(n, D)                        # w'w - 1
         sph[0] = -1.0
-        self.Mlam = _times_fixed(sph, 2, n, 0, self.lam_deg, D)
-        self.nlam = len(_exponents(n, 0, self.lam_deg))
+        self.Mlam = times_fixed(sph, 2, n, 0, self.lam_deg, D)
+        self.nlam = len(exponents(n, 0, self.lam_deg))
         self.degs = np.arange(1, vdeg + 1)
         self.last_reason = ""
 
@@ -435,11 +435,11 @@ class _FunnelProgram:
         mdl = self.model(k)
         r = math.sqrt(rho)
         scale = r ** self.degs
-        sdp = _Sdp()
+        sdp = Sdp()
         gam = sdp.free(1)
         sdp.cost[gam] = np.array([1.0])
         n, D = self.n, self.D
-        one = np.zeros(len(_space(n, D))); one[0] = 1.0
+        one = np.zeros(len(space(n, D))); one[0] = 1.0
         count = 0
         for mode in _modes(self.sys.m, self.sat):
             gl = _region_constraints(self.sys, mdl.forms, r, mode)
@@ -455,9 +455,9 @@ class _FunnelProgram:
             blocks = {gam: one[:, None], lam: self.Mlam, Q: -self.Gm}
             for c0, a in gl:
                 # g in w at level rho: c0 / r + a' w  (c0, a normalised by |a|; w on the unit sphere)
-                g = _linear_poly(c0 / r, a, 1)
-                sig = sdp.gram(len(_exponents(n, 0, self.sdeg)))
-                blocks[sig] = -_gram_times_fixed(g, 1, n, 0, self.sdeg, D)
+                g = linear_poly(c0 / r, a, 1)
+                sig = sdp.gram(len(exponents(n, 0, self.sdeg)))
+                blocks[sig] = -gram_times_fixed(g, 1, n, 0, self.sdeg, D)
             sdp.equal(blocks, vd)
         if count == 0:   # pragma: no cover - the unsaturated region always meets a small ball
             return np.inf
@@ -676,22 +676,22 @@ def sos_jump_bound(sys: System, x_minus: np.ndarray, S_minus: np.ndarray, rho_mi
     JT = J @ T
     HT = np.einsum("ijk,ja,kb->iab", H, T, T)
     # coefficients of each component of the reset's deviation, degree <= 2 in v
-    E = np.stack([_linear_poly(float(e0[i]), JT[i], 2) + _tensor_coeffs(0.5 * HT[i], 2) for i in range(n)])
+    E = np.stack([linear_poly(float(e0[i]), JT[i], 2) + tensor_coeffs(0.5 * HT[i], 2) for i in range(n)])
     P = np.asarray(S_plus, float) @ E
-    p = np.zeros(len(_space(n, D)))        # V+(v) = e(v)' S_plus e(v), degree 4
+    p = np.zeros(len(space(n, D)))        # V+(v) = e(v)' S_plus e(v), degree 4
     for i in range(n):
-        p += _times_fixed(E[i], 2, n, 0, 2, D) @ P[i]
-    one = np.zeros(len(_space(n, D))); one[0] = 1.0
-    ball = one - _squared_norm(n, D)                     # 1 - v'v
-    g = _linear_poly(gx / na, a / na, D)
-    sdp = _Sdp()
+        p += times_fixed(E[i], 2, n, 0, 2, D) @ P[i]
+    one = np.zeros(len(space(n, D))); one[0] = 1.0
+    ball = one - squared_norm(n, D)                     # 1 - v'v
+    g = linear_poly(gx / na, a / na, D)
+    sdp = Sdp()
     gam = sdp.free(1)
     sdp.cost[gam] = np.array([1.0])
-    sig = sdp.gram(len(_exponents(n, 0, 1)))
-    mu = sdp.free(len(_exponents(n, 0, D - 1)))
-    Gm, s = _gram_map(n, 0, D // 2, D)
+    sig = sdp.gram(len(exponents(n, 0, 1)))
+    mu = sdp.free(len(exponents(n, 0, D - 1)))
+    Gm, s = gram_map(n, 0, D // 2, D)
     Q = sdp.gram(s)
-    sdp.equal({gam: one[:, None], sig: -_gram_times_fixed(ball, 2, n, 0, 1, D),
-               mu: -_times_fixed(g, 1, n, 0, D - 1, D), Q: -Gm}, p)
-    z, _ = sdp.solve(_chain_cached(getattr(opt, "sos_solver", "auto")), gam)
+    sdp.equal({gam: one[:, None], sig: -gram_times_fixed(ball, 2, n, 0, 1, D),
+               mu: -times_fixed(g, 1, n, 0, D - 1, D), Q: -Gm}, p)
+    z, _ = sdp.solve(chain_cached(getattr(opt, "sos_solver", "auto")), gam)
     return np.inf if z is None else max(float(z[0]), 0.0)

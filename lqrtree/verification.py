@@ -260,7 +260,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         # where each closed loop stands on its own clock after the run
         pol(roll.t[-1], xe)
         tau = roll.t[-1] + pol.offset
-        i0, i1, a = pol._interp(tau)
+        i0, i1, a = pol.rows_at(tau)
         x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
         d = sys.wrap(xe - x0)
         V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d)

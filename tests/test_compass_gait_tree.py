@@ -192,7 +192,7 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
     from lqrtree.trajopt import CollocationResult
     shaped = goal.funnel
     tree = goal.tree()
-    snap = planner._snapshot(tree)
+    snap = planner.snapshot(tree)
     targets = []
 
     def failing(sys, x_start, x_end, **kw):

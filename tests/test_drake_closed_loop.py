@@ -96,12 +96,12 @@ def test_pendulum_tree_in_drakes_pendulum_plant(small_pendulum_tree):
 @pytest.fixture(scope="module")
 def cart_pole_tree():
     """The cart-pole's goal and one verified swing-up branch (sampling verifier)."""
-    from lqrtree.planner import _snapshot, extend, goal_tree
+    from lqrtree.planner import snapshot, extend, goal_tree
     from lqrtree.systems import get_system
     cp = get_system("cart-pole")
     opts = build_options(cp, verifier="sampling")
     tree = goal_tree(cp, opts, np.random.default_rng(0))
-    ext = extend(cp, *_snapshot(tree), np.array([0.3, 0.4, 0.0, 0.0]), [0, 1], opts)
+    ext = extend(cp, *snapshot(tree), np.array([0.3, 0.4, 0.0, 0.0]), [0, 1], opts)
     assert ext.success, ext.reason
     tree.add_node(ext.sols, ext.rhos, ext.parent_row)
     return tree

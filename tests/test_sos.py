@@ -187,7 +187,7 @@ def test_branch_without_feedback_is_rejected(branch, rng):
 
 def test_failed_programs_reject_the_branch_with_a_reason(branch, rng, monkeypatch):
     p, sol = branch
-    monkeypatch.setattr(sos._Sdp, "solve", lambda self, chain, blk: (None, "forced failure"))
+    monkeypatch.setattr(sos.Sdp, "solve", lambda self, chain, blk: (None, "forced failure"))
     with pytest.raises(sos.SosFailure, match="forced failure"):
         sos.sos_rho(p, sol, 1.0, VerifierOptions(), rng)
     with pytest.raises(sos.SosFailure):

@@ -9,7 +9,7 @@ import pytest
 
 from lqrtree import planner
 from lqrtree.parallel import make_executor
-from lqrtree.planner import build, extend, goal_tree, _snapshot
+from lqrtree.planner import build, extend, goal_tree, snapshot
 from lqrtree.stopping import NEVER, StopCondition, Stopped
 from lqrtree.systems import get_system
 from lqrtree.verification import VerifierOptions, sampling_rho
@@ -38,7 +38,7 @@ def cart_pole_goal():
 
 def test_an_extension_in_a_worker_ends_at_the_deadline_passed_in(cart_pole_goal):
     sys_, opts, tree = cart_pole_goal
-    snap = _snapshot(tree)
+    snap = snapshot(tree)
     x_s = np.array([0.5, 0.3, 0.0, 0.0])                 # hanging down: a swing-up to plan
     ok = extend(sys_, *snap[:4], x_s, [0, 1], opts)
     assert ok.success and ok.timings["trajopt"] > 0.05
@@ -55,7 +55,7 @@ def test_an_extension_in_a_worker_ends_at_the_deadline_passed_in(cart_pole_goal)
 
 def test_the_verifiers_end_at_the_stop_condition(cart_pole_goal):
     sys_, opts, tree = cart_pole_goal
-    snap = _snapshot(tree)
+    snap = snapshot(tree)
     ext = extend(sys_, *snap[:4], np.array([0.5, 0.3, 0.0, 0.0]), [0, 1], opts)
     with pytest.raises(Stopped):
         sampling_rho(sys_, ext.sols[0], float(ext.rhos[0][-1]), VerifierOptions(),
