@@ -55,7 +55,7 @@ for run in range(a.runs):
         x = x + sys_.control_dt * sys_.f(x, u)
 calls = np.array(calls) * 1e6
 entries = np.array(entries) * 1e6
-res = {"system": a.system, "nodes": tree.n_nodes, "rows": int(len(fl["rho"])), "calls": int(len(calls)),
+res = {"system": a.system, "nodes": tree.n_nodes, "rows": int(len(fl.rho)), "calls": int(len(calls)),
        "median_us": float(np.median(calls)), "p90_us": float(np.percentile(calls, 90)),
        "p99_us": float(np.percentile(calls, 99)), "first_call_lookup_median_us": float(np.median(entries)),
        "machine": machine(), "commit": git_rev()}

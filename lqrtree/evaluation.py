@@ -36,7 +36,7 @@ def json_safe(obj):
 
 
 def default_horizon(tree: Tree) -> float:
-    tgo = float(np.max(tree.flat()["tgo"])) if len(tree.pieces) else 0.0
+    tgo = float(np.max(tree.flat().tgo)) if len(tree.pieces) else 0.0
     settle = tree.system.settle_s
     goal = tree.meta.get("goal")
     basin = goal.get("basin") if isinstance(goal, dict) else None
@@ -109,7 +109,7 @@ def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
     the ellipsoids of a pre-impact piece reach across the guard) and, on falsified trees, draws
     outside the sampling region (where their funnels were never tested) are drawn again."""
     fl = tree.flat()
-    rows = np.nonzero(fl["rho"] > 0)[0]
+    rows = np.nonzero(fl.rho > 0)[0]
     if len(rows) == 0:
         raise ValueError("the tree has no funnel to draw states from")
     out, tries = [], 0
@@ -118,7 +118,7 @@ def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
         if tries > 1000 * k:
             raise ValueError("the tree claims almost none of its funnels' states")
         for r in rows[rng.integers(len(rows), size=k - len(out))]:
-            x = fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0]
+            x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
             if tree.contains(x):
                 out.append(x)
     return np.array(out)

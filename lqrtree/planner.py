@@ -242,14 +242,17 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
 
 
 def snapshot(tree: Tree):
+    """What an extension needs of the tree (:func:`extend`'s arguments after the system): the
+    rows with a funnel (x0, S, rho, their flat row numbers) and, for walkers, the ``links`` that
+    :func:`advance` and :func:`tree_guess` follow along the tree."""
     fl = tree.flat()
-    rows = np.nonzero(fl["rho"] > 0)[0]
-    snap = (fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows)
+    rows = np.nonzero(fl.rho > 0)[0]
+    snap = (fl.x0[rows], fl.S[rows], fl.rho[rows], rows)
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = {"offsets": fl["offsets"], "t": fl["t"], "x0": fl["x0"], "u0": fl["u0"], "xd0": fl["xd0"],
-             "S": fl["S"], "rho": fl["rho"],
+    links = {"offsets": fl.offsets, "t": fl.t, "x0": fl.x0, "u0": fl.u0, "xd0": fl.xd0,
+             "S": fl.S, "rho": fl.rho,
              "next_piece": np.array([p.next_piece for p in tree.pieces]),
              "next_index": np.array([p.next_index for p in tree.pieces]),
              "impact": np.array([p.impact for p in tree.pieces])}

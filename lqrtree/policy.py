@@ -13,7 +13,7 @@ import numpy as np
 
 
 
-def hermite_rows(fl: dict, i0, i1, a, h):
+def hermite_rows(x0: np.ndarray, xd0: np.ndarray, i0, i1, a, h):
     """Nominal state between grid rows by cubic Hermite interpolation (the rows' states and
     velocities): linear interpolation errs by ~h^2 |x''| / 8, which a walker's thin funnels (S up
     to 1e5) would read as leaving the funnel."""
@@ -21,7 +21,7 @@ def hermite_rows(fl: dict, i0, i1, a, h):
     h = np.asarray(h, float)[..., None]
     h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
     h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
-    return h00 * fl["x0"][i0] + h10 * h * fl["xd0"][i0] + h01 * fl["x0"][i1] + h11 * h * fl["xd0"][i1]
+    return h00 * x0[i0] + h10 * h * xd0[i0] + h01 * x0[i1] + h11 * h * xd0[i1]
 
 
 class BatchPolicy:
@@ -45,7 +45,7 @@ class BatchPolicy:
         P = len(tree.pieces)
         self.t0 = np.array([p.sol.t[0] for p in tree.pieces])
         self.tf = np.array([p.sol.t[-1] for p in tree.pieces])
-        self.G = np.diff(fl["offsets"])
+        self.G = np.diff(fl.offsets)
         self.h = np.where(self.G > 1, (self.tf - self.t0) / np.maximum(self.G - 1, 1), 1.0)
         self.next_piece = np.array([p.next_piece for p in tree.pieces])
         self.next_t = np.array([tree.pieces[p.next_piece].sol.t[p.next_index] if p.next_piece >= 0 else 0.0
@@ -54,8 +54,8 @@ class BatchPolicy:
         # pieces that end in an impact hand over when the impact is seen, not on the clock
         self.impact = np.array([p.impact for p in tree.pieces])
         self.hybrid = bool(self.sys.hybrid)
-        goal_rows = np.array([tree.pieces[i].node == 0 for i in fl["piece"]])
-        self.allowed = (goal_rows if root_only else True) & (fl["rho"] > 0)
+        goal_rows = np.array([tree.pieces[i].node == 0 for i in fl.piece])
+        self.allowed = (goal_rows if root_only else True) & (fl.rho > 0)
         # where no funnel holds the state: the least V/rho row of any funnel ("nearest"), or of
         # the goal's ("goal"), as the system documents (measured per system)
         self.out_allowed = self.allowed
@@ -116,18 +116,18 @@ class BatchPolicy:
             cand = cand[self.allowed[cand]]
             if len(cand):
                 v = self.tree.values(X[0], cand)
-                key = v if self.by_cost else fl["tgo"][cand] + 1e-3 * v / fl["rho"][cand]
+                key = v if self.by_cost else fl.tgo[cand] + 1e-3 * v / fl.rho[cand]
                 return np.array([cand[np.argmin(key)]])
         rows = np.nonzero(self.allowed)[0]
         out = np.empty(len(X), dtype=int)
         chunk = max(1, 2_000_000 // max(len(rows), 1))
         for a in range(0, len(X), chunk):
             Xc = X[a:a + chunk]
-            d = self.sys.wrap(Xc[:, None, :] - fl["x0"][rows][None])
-            v = np.einsum("bki,kij,bkj->bk", d, fl["S"][rows], d)
-            ratio = v / fl["rho"][rows]
+            d = self.sys.wrap(Xc[:, None, :] - fl.x0[rows][None])
+            v = np.einsum("bki,kij,bkj->bk", d, fl.S[rows], d)
+            ratio = v / fl.rho[rows]
             inside = ratio <= 1.0
-            key = v if self.by_cost else fl["tgo"][rows][None] + 1e-3 * ratio
+            key = v if self.by_cost else fl.tgo[rows][None] + 1e-3 * ratio
             score = np.where(inside, key, np.inf)
             best_in = np.argmin(score, axis=1)
             best_out = np.argmin(np.where(self.out_allowed[rows][None], ratio, np.inf), axis=1)
@@ -178,12 +178,12 @@ class BatchPolicy:
 
     def start_at(self, rows: np.ndarray, t: float = 0.0) -> None:
         """Start each closed loop on the given flat rows (instead of looking the state up)."""
-        self.piece = self.fl["piece"][rows].copy()
-        self.offset = self.fl["t"][rows] - t
+        self.piece = self.fl.piece[rows].copy()
+        self.offset = self.fl.t[rows] - t
 
     def _enter(self, which: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
         r = self.lookup(X[which])
-        self.piece[which] = self.fl["piece"][r]
+        self.piece[which] = self.fl.piece[r]
         self.offset[which] = self.entry_clock(X[which], r) - t[which]
 
     def entry_clock(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -191,17 +191,17 @@ class BatchPolicy:
         hybrid systems between grid rows by Newton steps along the nominal's velocity (a walker's
         funnels are thin along the flow)."""
         fl = self.fl
-        tau = fl["t"][r].astype(float)
+        tau = fl.t[r].astype(float)
         if not self.hybrid:
             return tau
         keep = self.piece
-        self.piece = fl["piece"][r]
+        self.piece = fl.piece[r]
         try:
             p = self.piece
             for _ in range(2):
                 i0, i1, a, x0 = self.nominal(tau)
-                xd = (1 - a)[:, None] * fl["xd0"][i0] + a[:, None] * fl["xd0"][i1]
-                S = fl["S"][r]
+                xd = (1 - a)[:, None] * fl.xd0[i0] + a[:, None] * fl.xd0[i1]
+                S = fl.S[r]
                 d = self.sys.wrap(X - x0)
                 step = np.einsum("bi,bij,bj->b", xd, S, d) / np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12)
                 tau = np.clip(tau + np.clip(step, -self.h[p], self.h[p]), self.t0[p], self.tf[p])
@@ -217,8 +217,8 @@ class BatchPolicy:
         g0 = np.clip(np.floor(g).astype(int), 0, np.maximum(self.G[p] - 2, 0))
         a = np.clip(g - g0, 0.0, 1.0)
         a = np.where(self.G[p] > 1, a, 0.0)
-        i0 = self.fl["offsets"][p] + g0
-        i1 = np.minimum(i0 + 1, self.fl["offsets"][p + 1] - 1)
+        i0 = self.fl.offsets[p] + g0
+        i1 = np.minimum(i0 + 1, self.fl.offsets[p + 1] - 1)
         return i0, i1, a
 
     def nominal(self, tau: np.ndarray):
@@ -230,7 +230,7 @@ class BatchPolicy:
         p = self.piece
         beyond = tau - np.clip(tau, self.t0[p], self.tf[p])
         end = np.where(beyond > 0, i1, i0)
-        x0 = hermite_rows(self.fl, i0, i1, a, self.h[p]) + beyond[:, None] * self.fl["xd0"][end]
+        x0 = hermite_rows(self.fl.x0, self.fl.xd0, i0, i1, a, self.h[p]) + beyond[:, None] * self.fl.xd0[end]
         return i0, i1, a, x0
 
     # ---- control ------------------------------------------------------------------------
@@ -270,8 +270,8 @@ class BatchPolicy:
         i0, i1, a, x0 = self.nominal(tau)
         a2 = a[:, None]
         d = self.sys.wrap(X - x0)
-        S = fl["S"][i0]
-        rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
+        S = fl.S[i0]
+        rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
         # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
         # the whole tree; doing it at every sample made walker evaluations ten times slower)
@@ -280,26 +280,26 @@ class BatchPolicy:
             self.last_lookup[outside] = t[outside]
             # left the current funnel (noise, a push): switch if another funnel holds the state
             r = self.lookup(X[outside])
-            d_new = self.sys.wrap(X[outside] - fl["x0"][r])
-            holds = np.einsum("bi,bij,bj->b", d_new, fl["S"][r], d_new) <= fl["rho"][r]
+            d_new = self.sys.wrap(X[outside] - fl.x0[r])
+            holds = np.einsum("bi,bij,bj->b", d_new, fl.S[r], d_new) <= fl.rho[r]
             idx = np.nonzero(outside)[0][holds]
             if len(idx):
-                self.piece[idx] = fl["piece"][r[holds]]
-                self.offset[idx] = fl["t"][r[holds]] - t[idx]
+                self.piece[idx] = fl.piece[r[holds]]
+                self.offset[idx] = fl.t[r[holds]] - t[idx]
                 tau = t + self.offset
                 i0, i1, a, x0 = self.nominal(tau)
                 a2 = a[:, None]
                 d = self.sys.wrap(X - x0)
-        K = (1 - a2[..., None]) * fl["K"][i0] + a2[..., None] * fl["K"][i1]
+        K = (1 - a2[..., None]) * fl.K[i0] + a2[..., None] * fl.K[i1]
         if self.hybrid:
             # the input is held until the next sample: feed forward the nominal input of the
             # middle of that interval (taken as long as the last one), not of its start; this
             # takes the O(dt) lag of a zero-order hold off the nominal (measured on the gait at
             # 1 kHz: V after one step of the nominal 4e-3 without, far below with)
             j0, j1, b = self.rows_at(tau + self.feedforward_lead * hold)
-            u0 = (1 - b[:, None]) * fl["u0"][j0] + b[:, None] * fl["u0"][j1]
+            u0 = (1 - b[:, None]) * fl.u0[j0] + b[:, None] * fl.u0[j1]
         else:
-            u0 = (1 - a2) * fl["u0"][i0] + a2 * fl["u0"][i1]
+            u0 = (1 - a2) * fl.u0[i0] + a2 * fl.u0[i1]
         u = self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
         if self.tv is not None:
             u = self._goal_law(X, u, hit if self.hybrid and not new.all() else None)
@@ -353,7 +353,7 @@ class TreeController:
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
         r = b.lookup(x[None])
-        self._p = int(b.fl["piece"][r[0]])
+        self._p = int(b.fl.piece[r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
 
     def _grid(self, p: int, tau: float) -> tuple[int, int, float]:
@@ -367,7 +367,7 @@ class TreeController:
             a = min(max(g - g0, 0.0), 1.0)
         else:
             g0, a = 0, 0.0
-        i0 = int(b.fl["offsets"][p]) + g0
+        i0 = int(b.fl.offsets[p]) + g0
         return i0, (i0 + 1 if G > 1 else i0), a
 
     def _rows(self, t: float, x: np.ndarray):
@@ -388,14 +388,14 @@ class TreeController:
         if G > 1:
             a2, a3 = a * a, a * a * a
             hp = b.h[p]
-            x0 = ((2 * a3 - 3 * a2 + 1) * fl["x0"][i0] + (a3 - 2 * a2 + a) * hp * fl["xd0"][i0]
-                  + (-2 * a3 + 3 * a2) * fl["x0"][i1] + (a3 - a2) * hp * fl["xd0"][i1])
+            x0 = ((2 * a3 - 3 * a2 + 1) * fl.x0[i0] + (a3 - 2 * a2 + a) * hp * fl.xd0[i0]
+                  + (-2 * a3 + 3 * a2) * fl.x0[i1] + (a3 - a2) * hp * fl.xd0[i1])
         else:
-            x0 = fl["x0"][i0]
+            x0 = fl.x0[i0]
         if tau > b.tf[p]:                       # nominal extended as in BatchPolicy.nominal
-            x0 = x0 + (tau - b.tf[p]) * fl["xd0"][i1]
+            x0 = x0 + (tau - b.tf[p]) * fl.xd0[i1]
         elif tau < b.t0[p]:
-            x0 = x0 + (tau - b.t0[p]) * fl["xd0"][i0]
+            x0 = x0 + (tau - b.t0[p]) * fl.xd0[i0]
         d = x - x0
         for k in self._wrap:
             d[k] = (d[k] + np.pi) % (2 * np.pi) - np.pi
@@ -422,24 +422,24 @@ class TreeController:
             self._enter(t, x)
         fl = self._b.fl
         i0, i1, a, d = self._rows(t, x)
-        rho = fl["rho"][i0] + a * (fl["rho"][i1] - fl["rho"][i0])
-        if (b.relookup and not b.stay[self._p] and d @ fl["S"][i0] @ d > (1.0 + b.relookup_margin) * rho
+        rho = fl.rho[i0] + a * (fl.rho[i1] - fl.rho[i0])
+        if (b.relookup and not b.stay[self._p] and d @ fl.S[i0] @ d > (1.0 + b.relookup_margin) * rho
                 and t - self._last_lookup >= b.relookup_period_s):
             self._last_lookup = t
             # pushed out of the funnel being tracked: take another one if it holds the state
             r = int(self._b.lookup(x[None])[0])
-            dn = self._b.sys.wrap(x - fl["x0"][r])
-            if dn @ fl["S"][r] @ dn <= fl["rho"][r]:
-                self._p = int(fl["piece"][r])
-                self._offset = float(fl["t"][r]) - t
+            dn = self._b.sys.wrap(x - fl.x0[r])
+            if dn @ fl.S[r] @ dn <= fl.rho[r]:
+                self._p = int(fl.piece[r])
+                self._offset = float(fl.t[r]) - t
                 i0, i1, a, d = self._rows(t, x)
-        K = fl["K"][i0] + a * (fl["K"][i1] - fl["K"][i0])
+        K = fl.K[i0] + a * (fl.K[i1] - fl.K[i0])
         if b.hybrid and hold > 0:
             # BatchPolicy's mid-interval feed-forward
             j0, j1, w = self._grid(self._p, t + self._offset + b.feedforward_lead * hold)
-            u0 = fl["u0"][j0] + w * (fl["u0"][j1] - fl["u0"][j0])
+            u0 = fl.u0[j0] + w * (fl.u0[j1] - fl.u0[j0])
         else:
-            u0 = fl["u0"][i0] + a * (fl["u0"][i1] - fl["u0"][i0])
+            u0 = fl.u0[i0] + a * (fl.u0[i1] - fl.u0[i0])
         u = np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
         if b.tv is not None:
             u = self._goal_law(x, u)

@@ -33,6 +33,27 @@ class TreeFileError(ValueError):
     """A tree file that is missing, truncated, corrupted or not ours."""
 
 
+@dataclass(frozen=True, eq=False)
+class FlatTree:
+    """Every grid point of every piece as one row (:meth:`Tree.flat`), R rows in all: the pieces'
+    grids (:class:`~lqrtree.control.GridSolution`'s fields) and funnel levels concatenated, with
+    where each row comes from and what it is worth.  Read-only: a changed tree makes a new one."""
+
+    t: np.ndarray        #: (R,) time on the row's piece's clock
+    x0: np.ndarray       #: (R, n) nominal state
+    u0: np.ndarray       #: (R, m) nominal input
+    xd0: np.ndarray      #: (R, n) nominal state's velocity
+    S: np.ndarray        #: (R, n, n) TVLQR cost-to-go matrix
+    Sdot: np.ndarray     #: (R, n, n) its time derivative
+    K: np.ndarray        #: (R, m, n) TVLQR gain
+    rho: np.ndarray      #: (R,) funnel level (V <= rho; 0: no funnel)
+    piece: np.ndarray    #: (R,) the row's piece
+    index: np.ndarray    #: (R,) the row's grid index on its piece
+    offsets: np.ndarray  #: (P + 1,) first row of each piece, then R
+    tgo: np.ndarray      #: (R,) time to the goal along the chain of pieces (goal rows: 0)
+    hw: np.ndarray       #: (R, n) half-widths of the funnel slice's bounding box
+
+
 @dataclass
 class Piece:
     sol: GridSolution
@@ -74,7 +95,8 @@ class Tree:
                  impacts: list[bool] | None = None) -> int:
         """Append a trajectory whose last piece ends at flat row ``parent_entry`` of the tree."""
         node = self.n_nodes
-        p_piece, p_index = self.flat()["piece"][parent_entry], self.flat()["index"][parent_entry]
+        fl = self.flat()
+        p_piece, p_index = fl.piece[parent_entry], fl.index[parent_entry]
         first = len(self.pieces)
         impacts = impacts or [False] * (len(sols) - 1)
         for i, (sol, rho) in enumerate(zip(sols, rhos)):
@@ -87,7 +109,7 @@ class Tree:
         return node
 
     # ---- flat view ------------------------------------------------------------------------
-    def flat(self) -> dict:
+    def flat(self) -> FlatTree:
         """Concatenated rows of all pieces (cached until the tree changes)."""
         if self._flat is not None:
             return self._flat
@@ -108,8 +130,8 @@ class Tree:
             q = self.pieces[p.next_piece]
             end_tgo[i] = 0.0 if q.node == 0 else q.sol.t[-1] - q.sol.t[p.next_index] + end_tgo[p.next_piece]
             tgo[offs[i]:offs[i + 1]] = p.sol.t[-1] - p.sol.t + end_tgo[i]
-        self._flat = dict(cat, rho=rho, piece=piece, index=index, offsets=offs, tgo=tgo,
-                          hw=half_widths(cat["S"], rho))
+        self._flat = FlatTree(**cat, rho=rho, piece=piece, index=index, offsets=offs, tgo=tgo,
+                              hw=half_widths(cat["S"], rho))
         return self._flat
 
     # ---- queries ----------------------------------------------------------------------------
@@ -117,17 +139,17 @@ class Tree:
         """V of state x at the given flat rows (all rows by default)."""
         fl = self.flat()
         rows = slice(None) if rows is None else rows
-        d = self.system.wrap(np.asarray(x, float) - fl["x0"][rows])
-        return np.einsum("ki,kij,kj->k", d, fl["S"][rows], d)
+        d = self.system.wrap(np.asarray(x, float) - fl.x0[rows])
+        return np.einsum("ki,kij,kj->k", d, fl.S[rows], d)
 
     def containing(self, x: np.ndarray) -> np.ndarray:
         """Flat rows whose funnel slice contains x (box prefilter, then the quadratic form)."""
         fl = self.flat()
-        d = np.abs(self.system.wrap(np.asarray(x, float) - fl["x0"]))
-        cand = np.nonzero(np.all(d <= fl["hw"], axis=1))[0]
+        d = np.abs(self.system.wrap(np.asarray(x, float) - fl.x0))
+        cand = np.nonzero(np.all(d <= fl.hw, axis=1))[0]
         if len(cand) == 0:
             return cand
-        return cand[self.values(x, cand) <= fl["rho"][cand]]
+        return cand[self.values(x, cand) <= fl.rho[cand]]
 
     def exclude(self, x: np.ndarray, factor: float = 0.99) -> int:
         """Shrink every branch's funnel slice that holds x to ``factor`` times V there, so that
@@ -135,10 +157,10 @@ class Tree:
         The goal's funnel keeps its own certificate: success is judged by it."""
         fl = self.flat()
         rows = self.containing(x)
-        rows = rows[[self.pieces[p].node != 0 for p in fl["piece"][rows]]] if len(rows) else rows
+        rows = rows[[self.pieces[p].node != 0 for p in fl.piece[rows]]] if len(rows) else rows
         V = self.values(x, rows)
         for r, v in zip(rows, V):
-            self.pieces[fl["piece"][r]].rho[fl["index"][r]] = factor * v
+            self.pieces[fl.piece[r]].rho[fl.index[r]] = factor * v
         self._flat = None
         return len(rows)
 
@@ -162,7 +184,7 @@ class Tree:
         """Flat row minimising the TVLQR cost-to-go metric V(x, t) over rows with a funnel."""
         fl = self.flat()
         v = self.values(x)
-        v[fl["rho"] <= 0] = np.inf
+        v[fl.rho <= 0] = np.inf
         return int(np.argmin(v))
 
     def controller(self, root_only: bool = False):
@@ -187,9 +209,9 @@ class Tree:
         if os.path.isdir(path):
             path = os.path.join(path, "tree.npz")
         fl = self.flat()
-        arrays = {k: fl[k] for k in _PIECE_FIELDS}
-        arrays["rho"] = fl["rho"]
-        arrays["offsets"] = fl["offsets"]
+        arrays = {k: getattr(fl, k) for k in _PIECE_FIELDS}
+        arrays["rho"] = fl.rho
+        arrays["offsets"] = fl.offsets
         arrays["piece_table"] = np.array(
             [[p.node, p.next_piece, p.next_index, int(p.impact), int(p.stationary)] for p in self.pieces],
             dtype=np.int64).reshape(-1, 5)

@@ -251,7 +251,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         X = X[sys.admissible(X)]          # a foot below the ground is no state to certify
         pol = BatchPolicy(mini, relookup=False)
         pol.reset(len(X))
-        pol.start_at(np.full(len(X), fl["offsets"][0] + k0))
+        pol.start_at(np.full(len(X), fl.offsets[0] + k0))
         duration = (GA - 1 - k0 + w_post) * h
         dt = min(sys.control_dt, h)
         steps = max(1, int(np.ceil(duration / dt)))
@@ -261,10 +261,10 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         pol(roll.t[-1], xe)
         tau = roll.t[-1] + pol.offset
         i0, i1, a = pol.rows_at(tau)
-        x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
+        x0 = (1 - a[:, None]) * fl.x0[i0] + a[:, None] * fl.x0[i1]
         d = sys.wrap(xe - x0)
-        V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d)
-        rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
+        V = np.einsum("bi,bij,bj->b", d, fl.S[i0], d)
+        rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         struck = roll.impacts >= 1
         ok = struck & ~roll.fallen & (V <= rho)
         if not cycle:

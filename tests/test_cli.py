@@ -114,11 +114,11 @@ def test_evaluate_inside_draws_every_state_in_a_funnel(small_pendulum_tree, monk
     rep = evaluation.evaluate(tree, 40, seed=1, inside=True)
     X = np.concatenate(seen)
     fl = tree.flat()
-    dx = tree.system.wrap(X[:, None, :] - fl["x0"][None])
-    V = np.einsum("bki,kij,bkj->bk", dx, fl["S"], dx)
-    held = V <= fl["rho"][None]
+    dx = tree.system.wrap(X[:, None, :] - fl.x0[None])
+    V = np.einsum("bki,kij,bkj->bk", dx, fl.S, dx)
+    held = V <= fl.rho[None]
     assert len(X) == 40 and held.any(axis=1).all()
-    goal_rows = fl["piece"] == 0
+    goal_rows = fl.piece == 0
     assert (~held[:, goal_rows].any(axis=1)).mean() >= 0.5
     assert rep["success_fraction"] >= 0.97
 
@@ -222,7 +222,7 @@ def test_checkpoints_load_and_match_their_reports(tmp_path):
     assert nodes[0] == 1 and nodes == sorted(nodes) and nodes[-1] == rep.nodes == tree.n_nodes >= 2
     last = load(seen[-1][0]).flat()
     for k in ("x0", "S", "K", "rho", "tgo"):
-        np.testing.assert_array_equal(last[k], tree.flat()[k])
+        np.testing.assert_array_equal(getattr(last, k), getattr(tree.flat(), k))
 
 
 @pytest.mark.parametrize("workers", [1, 2])

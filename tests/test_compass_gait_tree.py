@@ -122,7 +122,7 @@ def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker,
     path = tmp_path / "tree.npz"
     tree.save(str(path))
     back = lqrtree.load(str(path))
-    np.testing.assert_array_equal(back.flat()["rho"], tree.flat()["rho"])
+    np.testing.assert_array_equal(back.flat().rho, tree.flat().rho)
     # every planned strike is a downward crossing of the guard, as the simulator's (and a foot's),
     # with the swing leg in front (a real strike, not the walker stepping backwards)
     for p in tree.pieces:
@@ -145,9 +145,9 @@ def test_a_foot_below_the_ground_is_in_no_funnel(small_tree, walker):
     rng = np.random.default_rng(5)
     pre = [i for i, p in enumerate(tree.pieces) if p.impact and p.node != 0]
     assert pre
-    X = np.concatenate([fl["x0"][fl["offsets"][i + 1] - 2]
-                        + ellipsoid_samples(fl["S"][fl["offsets"][i + 1] - 2],
-                                            fl["rho"][fl["offsets"][i + 1] - 2], 200, rng) for i in pre])
+    X = np.concatenate([fl.x0[fl.offsets[i + 1] - 2]
+                        + ellipsoid_samples(fl.S[fl.offsets[i + 1] - 2],
+                                            fl.rho[fl.offsets[i + 1] - 2], 200, rng) for i in pre])
     beyond = ~walker.admissible(X)
     assert beyond.sum() >= 20          # near the strike, a good share of each ellipsoid is past it
     assert not any(tree.contains(x) for x in X[beyond])
@@ -181,10 +181,10 @@ def test_states_in_no_funnel_follow_the_funnel_of_least_v_over_rho(small_tree, w
     rows = pol.lookup(X[outside])
     fl = tree.flat()
     for x, r in zip(X[outside], rows):
-        ratio = tree.values(x) / np.where(fl["rho"] > 0, fl["rho"], np.nan)
+        ratio = tree.values(x) / np.where(fl.rho > 0, fl.rho, np.nan)
         assert ratio[r] == np.nanmin(ratio)
     root = BatchPolicy(tree, root_only=True).lookup(X[outside])
-    assert all(tree.pieces[p].node == 0 for p in fl["piece"][root])
+    assert all(tree.pieces[p].node == 0 for p in fl.piece[root])
 
 
 def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, monkeypatch):
@@ -206,7 +206,7 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
     assert len(targets) == len(opts.leads_s) >= 2
     # each lead plans onto a different point of the gait, further along it
     fl = tree.flat()
-    rows = [int(np.argmin(np.abs(fl["x0"] - x).sum(1))) for x in targets]
+    rows = [int(np.argmin(np.abs(fl.x0 - x).sum(1))) for x in targets]
     assert len(set(rows)) == len(rows)
 
 

@@ -114,7 +114,7 @@ def test_cart_pole_tree_in_drakes_multibody_plant(cart_pole_tree):
     sdf = FindResourceOrThrow("drake/examples/multibody/cart_pole/cart_pole.sdf")
     tree = cart_pole_tree
     X0 = funnel_states(tree, np.random.default_rng(22), 50)
-    assert np.mean([tree.pieces[tree.flat()["piece"][tree.nearest(x)]].node > 0 for x in X0]) > 0.5
+    assert np.mean([tree.pieces[tree.flat().piece[tree.nearest(x)]].node > 0 for x in X0]) > 0.5
 
     def add_plant(b):
         plant = b.AddSystem(MultibodyPlant(0.0))

@@ -1,4 +1,6 @@
 """The tree policy in closed loop."""
+from dataclasses import fields
+
 import numpy as np
 
 from lqrtree.evaluation import evaluate, goal_success, rollouts
@@ -71,7 +73,7 @@ def test_tree_beats_root_only(small_pendulum_tree):
 def _all_arrays(tree):
     fl = tree.flat()
     table = np.array([[p.node, p.next_piece, p.next_index, p.impact, p.stationary] for p in tree.pieces])
-    return dict({k: v for k, v in fl.items()}, piece_table=table)
+    return dict({f.name: getattr(fl, f.name) for f in fields(fl)}, piece_table=table)
 
 
 def _assert_same(a, b):
@@ -88,7 +90,7 @@ def test_same_seed_same_tree(pendulum):
     assert a.n_nodes >= 2
     _assert_same(a, b)                                  # every array, bit for bit
     fa, fc = a.flat(), c.flat()
-    assert fa["x0"].shape != fc["x0"].shape or not np.array_equal(fa["x0"], fc["x0"])
+    assert fa.x0.shape != fc.x0.shape or not np.array_equal(fa.x0, fc.x0)
 
 
 def test_same_seed_same_cart_pole_tree():

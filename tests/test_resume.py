@@ -65,8 +65,8 @@ def test_killed_and_resumed_build_equals_the_uninterrupted_one(uninterrupted, tm
     resumed, whole = load(out), load(uninterrupted)
     # no node lost: the tree at the kill is the first part of the resumed one
     assert resumed.n_nodes == whole.n_nodes > at_kill.n_nodes
-    rows = at_kill.flat()["offsets"][-1]
-    np.testing.assert_array_equal(resumed.flat()["x0"][:rows], at_kill.flat()["x0"])
+    rows = at_kill.flat().offsets[-1]
+    np.testing.assert_array_equal(resumed.flat().x0[:rows], at_kill.flat().x0)
     a, b = _arrays(out / "tree.npz"), _arrays(uninterrupted / "tree.npz")
     assert a.keys() == b.keys()
     for k in a:

@@ -171,9 +171,9 @@ def test_goal_rows_lie_in_the_basin(transverse_tree, rng):
     sys_ = get_system("compass-gait")
     tv = transverse_tree.transverse
     fl = transverse_tree.flat()
-    k = rng.integers(0, len(fl["t"]) - 1, 200)
+    k = rng.integers(0, len(fl.t) - 1, 200)
     from lqrtree.funnel import ellipsoid_samples
-    X = np.stack([fl["x0"][i] + ellipsoid_samples(fl["S"][i], fl["rho"][i], 1, rng)[0] for i in k])
+    X = np.stack([fl.x0[i] + ellipsoid_samples(fl.S[i], fl.rho[i], 1, rng)[0] for i in k])
     adm = sys_.admissible(X)
     assert tv.contains(sys_, X[adm]).mean() > 0.98
 

@@ -19,7 +19,7 @@ def test_round_trip_preserves_everything(small_pendulum_tree, tmp_path):
     assert len(back.pieces) == len(tree.pieces)
     a, b = tree.flat(), back.flat()
     for k in ("t", "x0", "u0", "S", "K", "rho", "tgo"):
-        np.testing.assert_array_equal(a[k], b[k])
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
     assert back.meta["build_report"] == tree.meta["build_report"]
     x = tree.pieces[-1].sol.x0[0]
     assert back.contains(x) == tree.contains(x)

@@ -61,7 +61,6 @@ def cycle_success(tree, roll, min_steps: int = 10, noisy: bool = False) -> np.nd
     G = len(sol.t)
     h = sol.t[1] - sol.t[0]
     T = sol.t[-1] - sol.t[0]
-    fl = {"x0": sol.x0, "xd0": sol.xd0}
 
     def nominal(tau):
         """Nominal state, velocity, S and rho at cycle times tau in [0, 1.1 T] (extended past the
@@ -69,7 +68,7 @@ def cycle_success(tree, roll, min_steps: int = 10, noisy: bool = False) -> np.nd
         g = np.clip(tau / h, 0, G - 1 - 1e-9)
         i0 = g.astype(int)
         a = g - i0
-        x0 = hermite_rows(fl, i0, i0 + 1, a, h)
+        x0 = hermite_rows(sol.x0, sol.xd0, i0, i0 + 1, a, h)
         late = np.maximum(tau - T, 0.0)
         x0 = x0 + late[:, None] * sol.xd0[-1]
         xd = (1 - a)[:, None] * sol.xd0[i0] + a[:, None] * sol.xd0[i0 + 1]
