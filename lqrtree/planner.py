@@ -433,16 +433,91 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     get_verifier(opts.verifier)          # an unknown name is an error before any work
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
-    rng = np.random.default_rng(opts.seed)
-    queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
-    if resume is not None:
-        tree, state = resume[0].copy(), resume[1]
-        rep = _report_from(state.report)
-        rng.bit_generator.state = state.rng_state
-        streak = state.streak
-        queue.extend((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
-        t_start = time.perf_counter() - rep.wall_time_s
+    run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
+    run.tree.meta = {**run.tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
+    if run.falsify:
+        run.tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
+    if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
+        run.save(checkpoint)
+    last_ck = time.perf_counter()
+    from .parallel import make_executor
+    pool = make_executor(opts.workers, executor, address)
+    previous = _catch_sigint(stop)
+    try:
+        while run.going(stop):
+            if run.falsify and not run.queue:
+                run.refill()
+            # where a cut-short batch takes the build back to, so that a resume draws it again
+            # (the exclusions it made are made again, to no further effect)
+            mark = run.mark()
+            batch = run.draw()
+            if not batch:
+                continue
+            snap = snapshot(run.tree)
+            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
+            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
+                               stop=stop)
+            if results is None or stop():
+                run.rewind(mark)         # interrupted or out of time: a cut-short batch does not count
+                break
+            run.add(batch, results)
+            if progress is not None:
+                progress(run.rep, run.streak, opts.max_iter)
+            if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
+                run.save(checkpoint)
+                last_ck = time.perf_counter()
+        run.rep.converged = run.streak >= opts.max_iter
+    except KeyboardInterrupt:
+        run.rep.interrupted = True
+    finally:
+        pool.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    if stop.interrupted:
+        run.rep.interrupted = True
+        run.rep.converged = False
+    run.rep.nodes = run.tree.n_nodes
+    if checkpoint is not None:
+        run.save(checkpoint)
     else:
+        _finish(run.rep, run.t_start)
+        run.tree.meta["build_report"] = run.rep.to_json()
+    return run.tree, run.rep
+
+
+def _catch_sigint(stop: StopCondition):
+    """In the main thread, the first Ctrl-C sets ``stop``'s interrupt (the build ends after the
+    batch) and a second one stops right now; returns the handler it replaced (None: none set)."""
+    if threading.current_thread() is not threading.main_thread() or stop.interrupt is None:
+        return None
+
+    def on_sigint(signum, frame):
+        if stop.interrupted:             # a second Ctrl-C: stop right now
+            raise KeyboardInterrupt
+        stop.interrupt.set()
+    return signal.signal(signal.SIGINT, on_sigint)
+
+
+@dataclass
+class _Run:
+    """A build under way: its tree, report, sampler and the run of consecutive covered-or-failed
+    samples (what :class:`BuildState` saves), and (tree falsification) the drawn samples with
+    their rollouts' verdicts not yet used."""
+
+    sys: System
+    opts: BuildOptions
+    tree: Tree
+    rep: BuildReport
+    rng: np.random.Generator
+    streak: int
+    queue: deque
+    t_start: float
+
+    def __post_init__(self):
+        self.falsify = _falsifies(self.sys, self.opts)
+
+    @classmethod
+    def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None) -> "_Run":
         t_start = time.perf_counter()
         rep = BuildReport(sys.name, opts.verifier, opts.seed)
         tv = time.perf_counter()
@@ -451,121 +526,99 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         else:
             tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
         rep.time_breakdown_s["verify"] += time.perf_counter() - tv
-        streak = 0
-    tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
-    falsify = _falsifies(sys, opts)
-    if falsify:
-        tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
+        return cls(sys, opts, tree, rep, np.random.default_rng(opts.seed), 0, deque(), t_start)
 
-    def save():
-        _finish(rep, t_start)
-        tree.meta["build_report"] = rep.to_json()
-        state = BuildState(rng.bit_generator.state, streak, rep.to_json(),
-                           [[x.tolist(), bool(h), bool(r)] for x, h, r in queue])
-        checkpoint(tree, rep, state)
+    @classmethod
+    def resumed(cls, sys: System, opts: BuildOptions, tree: Tree, state: BuildState) -> "_Run":
+        rng = np.random.default_rng(opts.seed)
+        rep = _report_from(state.report)
+        rng.bit_generator.state = state.rng_state
+        queue = deque((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
+        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, time.perf_counter() - rep.wall_time_s)
 
-    if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
-        save()
-    last_ck = time.perf_counter()
-    from .parallel import make_executor
-    pool = make_executor(opts.workers, executor, address)
-    previous = None
-    if threading.current_thread() is threading.main_thread() and stop.interrupt is not None:
-        def on_sigint(signum, frame):
-            if stop.interrupted:         # a second Ctrl-C: stop right now
-                raise KeyboardInterrupt
-            stop.interrupt.set()
-        previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
-               and not stop()):
-            batch = []
-            if falsify and not queue:
-                t = time.perf_counter()
-                queue.extend(_falsification_block(tree, sys, rng, opts.falsify_block))
-                rep.time_breakdown_s["verify"] += time.perf_counter() - t
-            # where a cut-short batch takes the build back to, so that a resume draws it again
-            # (the exclusions it made are made again, to no further effect)
-            mark = (rng.bit_generator.state, streak, _counts(rep), list(queue))
-            while len(batch) < opts.workers and rep.samples < opts.max_samples:
-                if falsify:
-                    if not queue:
-                        break
-                    x_s, held, reached = queue.popleft()
-                    rep.samples += 1
-                    if held and reached:
-                        rep.samples_inside += 1
-                        streak += 1
-                        if streak >= opts.max_iter:
-                            break
-                        continue
-                    if held:
-                        rep.samples_falsified += 1
-                        tree.exclude(x_s, opts.verifier_options.shrink)
-                    batch.append((x_s, [opts.seed, rep.samples]))
-                    continue
-                x_s = sys.sample_states(sys.sample_region, rng)
+    def going(self, stop: StopCondition) -> bool:
+        o = self.opts
+        return (self.streak < o.max_iter and self.rep.samples < o.max_samples
+                and self.tree.n_nodes < o.max_nodes and not stop())
+
+    def save(self, checkpoint) -> None:
+        _finish(self.rep, self.t_start)
+        self.tree.meta["build_report"] = self.rep.to_json()
+        state = BuildState(self.rng.bit_generator.state, self.streak, self.rep.to_json(),
+                           [[x.tolist(), bool(h), bool(r)] for x, h, r in self.queue])
+        checkpoint(self.tree, self.rep, state)
+
+    def refill(self) -> None:
+        t = time.perf_counter()
+        self.queue.extend(_falsification_block(self.tree, self.sys, self.rng, self.opts.falsify_block))
+        self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
+
+    def mark(self):
+        return self.rng.bit_generator.state, self.streak, _counts(self.rep), list(self.queue)
+
+    def rewind(self, mark) -> None:
+        self.rng.bit_generator.state, self.streak, counts, pending = mark
+        for k, v in counts.items():
+            setattr(self.rep, k, v)
+        self.queue.clear()
+        self.queue.extend(pending)
+
+    def _covered(self) -> bool:
+        """Count a covered sample; True once the run of them ends the build."""
+        self.rep.samples_inside += 1
+        self.streak += 1
+        return self.streak >= self.opts.max_iter
+
+    def draw(self) -> list:
+        """Up to ``workers`` samples to connect, with their extension seeds: drawn from the
+        sampling region and skipped when covered, or (tree falsification) taken from the queue,
+        the held ones that the tree took to the goal counted as covered and the others excluded
+        from the funnels that held them."""
+        opts, rep, batch = self.opts, self.rep, []
+        while len(batch) < opts.workers and rep.samples < opts.max_samples:
+            if self.falsify:
+                if not self.queue:
+                    break
+                x_s, held, reached = self.queue.popleft()
                 rep.samples += 1
-                if opts.skip_covered and tree.contains(x_s):
-                    rep.samples_inside += 1
-                    streak += 1
-                    if streak >= opts.max_iter:
+                if held and reached:
+                    if self._covered():
                         break
                     continue
+                if held:
+                    rep.samples_falsified += 1
+                    self.tree.exclude(x_s, opts.verifier_options.shrink)
                 batch.append((x_s, [opts.seed, rep.samples]))
-            if not batch:
                 continue
-            snap = snapshot(tree)
-            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
-            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
-                               stop=stop)
-            if results is None or stop():
-                # interrupted or out of time: a cut-short batch does not count
-                rng.bit_generator.state, streak, counts, pending = mark
-                for k, v in counts.items():
-                    setattr(rep, k, v)
-                queue.clear()
-                queue.extend(pending)
-                break
-            for (x_s, _), ext in zip(batch, results):
-                for k, v in ext.timings.items():
-                    rep.time_breakdown_s[k] += v
-                # a branch planned against the snapshot is still valid: the tree only grows
-                if ext.success and (falsify or not (opts.skip_covered and tree.contains(x_s))):
-                    tree.add_node(ext.sols, ext.rhos, ext.parent_row,
-                                  impacts=[True] * (len(ext.sols) - 1))
-                    streak = 0
-                elif ext.success:
-                    rep.samples_inside += 1
-                    streak += 1
-                else:
-                    rep.samples_failed += 1
-                    key = ext.outcome.value
-                    rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
-                    streak += 1
-            rep.nodes = tree.n_nodes
-            if progress is not None:
-                progress(rep, streak, opts.max_iter)
-            if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
-                save()
-                last_ck = time.perf_counter()
-        rep.converged = streak >= opts.max_iter
-    except KeyboardInterrupt:
-        rep.interrupted = True
-    finally:
-        pool.close()
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-    if stop.interrupted:
-        rep.interrupted = True
-        rep.converged = False
-    rep.nodes = tree.n_nodes
-    if checkpoint is not None:
-        save()
-    else:
-        _finish(rep, t_start)
-        tree.meta["build_report"] = rep.to_json()
-    return tree, rep
+            x_s = self.sys.sample_states(self.sys.sample_region, self.rng)
+            rep.samples += 1
+            if opts.skip_covered and self.tree.contains(x_s):
+                if self._covered():
+                    break
+                continue
+            batch.append((x_s, [opts.seed, rep.samples]))
+        return batch
+
+    def add(self, batch: list, results: list) -> None:
+        """The batch's extensions in sample order: branches added, failures counted."""
+        opts, rep, tree = self.opts, self.rep, self.tree
+        for (x_s, _), ext in zip(batch, results):
+            for k, v in ext.timings.items():
+                rep.time_breakdown_s[k] += v
+            # a branch planned against the snapshot is still valid: the tree only grows
+            if ext.success and (self.falsify or not (opts.skip_covered and tree.contains(x_s))):
+                tree.add_node(ext.sols, ext.rhos, ext.parent_row,
+                              impacts=[True] * (len(ext.sols) - 1))
+                self.streak = 0
+            elif ext.success:
+                rep.samples_inside += 1
+                self.streak += 1
+            else:
+                rep.samples_failed += 1
+                key = ext.outcome.value
+                rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
+                self.streak += 1
+        rep.nodes = tree.n_nodes
 
 
 def _falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int):

@@ -476,6 +476,53 @@ def _knots(G: int, stride: int) -> list[int]:
     return ks
 
 
+@dataclass
+class _Interval:
+    """One interval [t_k, t_k + h] of the level search, ending at level r1 with far-end Vdot
+    bound m1; the nominal's defects inside it at relative times ``tau`` (dn = sqrt(e'Se) > 0).
+    Levels are searched in x = log rho_k."""
+
+    prog: "_FunnelProgram"
+    k: int
+    h: float
+    r1: float
+    m1: float
+    expo: bool                   #: exponential interpolation of rho (else linear)
+    tau: np.ndarray
+    dn: np.ndarray
+
+    def __post_init__(self):
+        self.log_r1 = math.log(self.r1)
+
+    def need(self, x, mv):
+        """required rhodot (or rate c, exponential) at rho_k = e^x given its Vdot bound mv."""
+        r = math.exp(x)
+        tau, dn = self.tau, self.dn
+        if self.expo:
+            lev = np.exp(x + tau * (self.log_r1 - x))
+            dr = float(np.max(2 * dn / np.sqrt(lev))) if len(dn) else 0.0
+            return max(mv / r, self.m1 / self.r1) + dr
+        lev = r + tau * (self.r1 - r)
+        dr = float(np.max(2 * dn * np.sqrt(lev))) if len(dn) else 0.0
+        return max(mv, self.m1) + dr
+
+    def psi(self, x):
+        """required minus available rhodot at rho_k = e^x (<= 0: certified), the Vdot bound
+        there and the requirement."""
+        r = math.exp(x)
+        mv = self.prog.max_vdot(self.k, r)
+        req = self.need(x, mv)
+        avail = (self.log_r1 - x) / self.h if self.expo else (self.r1 - r) / self.h
+        return req - avail, mv, req
+
+    def fixed_point(self, x, req):
+        """The level at which the available rhodot would equal this requirement."""
+        if self.expo:
+            return self.log_r1 - self.h * req
+        y = self.r1 - self.h * req
+        return math.log(y) if y > 0 else x - math.log(4.0)
+
+
 def _level_search(prog: "_FunnelProgram", k: int, h: float, r1: float, m1: float, opt,
                   tau: np.ndarray | None = None, dn: np.ndarray | None = None):
     """Largest certified rho_k for the interval [t_k, t_k + h] that ends at level r1, whose
@@ -504,61 +551,46 @@ def _level_search(prog: "_FunnelProgram", k: int, h: float, r1: float, m1: float
     if not cap > floor:
         return None, (f"Vdot > rhodot at t={t_k + h:.3f} for every rho(t={t_k:.3f})"
                       f" (max Vdot on the boundary {m1:.3g}, rho={r1:.3g})")
-    log_r1 = math.log(r1)
-
-    def need(x, mv):
-        """required rhodot (or rate c, exponential) at rho_k = e^x given its Vdot bound mv."""
-        r = math.exp(x)
-        if expo:
-            lev = np.exp(x + tau * (log_r1 - x))
-            dr = float(np.max(2 * dn / np.sqrt(lev))) if len(dn) else 0.0
-            return max(mv / r, m1 / r1) + dr
-        lev = r + tau * (r1 - r)
-        dr = float(np.max(2 * dn * np.sqrt(lev))) if len(dn) else 0.0
-        return max(mv, m1) + dr
-
-    def psi(x):
-        """required minus available rhodot at rho_k = e^x (<= 0: certified)."""
-        r = math.exp(x)
-        mv = prog.max_vdot(k, r)
-        req = need(x, mv)
-        avail = (log_r1 - x) / h if expo else (r1 - r) / h
-        return req - avail, mv, req
-
-    def fixed_point(x, req):
-        """The level at which the available rhodot would equal this requirement."""
-        if expo:
-            return log_r1 - h * req
-        y = r1 - h * req
-        return math.log(y) if y > 0 else x - math.log(4.0)
-
+    iv = _Interval(prog, k, h, r1, m1, expo, tau, dn)
     x_hi = math.log(cap)
-    p_hi, m_hi, req_hi = psi(x_hi)
+    p_hi, m_hi, req_hi = iv.psi(x_hi)
     if p_hi <= 0:
         return cap, m_hi
-    # 1) find a certified level: fixed-point steps from above, then geometric steps
-    x_lo = p_lo = m_lo = None
+    lo, hi = _descend(iv, x_hi, p_hi, req_hi, tol, steps, math.log(floor))
+    if lo is None:
+        return None, (f"no level certified at t={t_k:.3f} down to {floor:g} "
+                      f"({prog.last_reason or 'Vdot > rhodot'})")
+    return _refine(iv, lo, hi, tol, steps)
+
+
+def _descend(iv: _Interval, x_hi: float, p_hi: float, req_hi: float, tol: float, steps: int,
+             x_floor: float):
+    """Step 1 of the level search, from the uncertified x_hi down: fixed-point steps, then
+    geometric ones, until a level is certified.  Returns ((x, psi, Vdot bound) of the certified
+    level or None, (x, psi) of the lowest uncertified one)."""
     x, md = x_hi, req_hi
-    x_floor = math.log(floor)
     for it in range(steps + 8):
         if np.isfinite(md):
-            xn = min(fixed_point(x, md), x - math.log(1.0 + tol))
+            xn = min(iv.fixed_point(x, md), x - math.log(1.0 + tol))
             if it >= 3:                  # slow convergence: at least halve
                 xn = min(xn, x - math.log(2.0))
         else:
             xn = x - math.log(4.0)       # program failed: shrink
         if xn < x_floor:
             break
-        px, mx, mdx = psi(xn)
+        px, mx, mdx = iv.psi(xn)
         if px <= 0:
-            x_lo, p_lo, m_lo = xn, px, mx
-            break
+            return (xn, px, mx), (x_hi, p_hi)
         x, md = xn, mdx
         x_hi, p_hi = xn, px
-    if x_lo is None:
-        return None, (f"no level certified at t={t_k:.3f} down to {floor:g} "
-                      f"({prog.last_reason or 'Vdot > rhodot'})")
-    # 2) refine inside the bracket [x_lo, x_hi] (Illinois regula falsi in log rho)
+    return None, (x_hi, p_hi)
+
+
+def _refine(iv: _Interval, lo: tuple, hi: tuple, tol: float, steps: int):
+    """Step 2 of the level search: Illinois regula falsi in log rho inside the bracket from the
+    certified ``lo`` = (x, psi, Vdot bound) to the uncertified ``hi`` = (x, psi), to a relative
+    ``tol``.  Returns (rho_k, its Vdot bound)."""
+    (x_lo, p_lo, m_lo), (x_hi, p_hi) = lo, hi
     side = 0
     for _ in range(steps):
         if x_hi - x_lo <= math.log(1.0 + tol):
@@ -569,7 +601,7 @@ def _level_search(prog: "_FunnelProgram", k: int, h: float, r1: float, m1: float
             xn = min(max(xn, x_lo + 0.05 * w), x_hi - 0.05 * w)
         else:
             xn = 0.5 * (x_lo + x_hi)
-        px, mx, _ = psi(xn)
+        px, mx, _ = iv.psi(xn)
         if px <= 0:
             x_lo, p_lo, m_lo = xn, px, mx
             if side == -1 and np.isfinite(p_hi):
