@@ -7,7 +7,8 @@
   from states drawn inside it, and shrink it to exclude every rollout that misses the end set.
 * ``sos`` — sums of squares on a Taylor model (see :mod:`lqrtree.sos`).
 
-Every verifier returns a rho array on the branch grid with rho[-1] = the end set's level.
+Every verifier returns a rho array on the branch grid with rho[-1] = the end set's level.  The
+planner and the cycle's goal reach them by name through :mod:`lqrtree.funnels.verifiers`.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_d
 from .integrate import rk4_step
 from .stopping import NEVER, StopCondition
 from .systems.base import System
+
 
 @dataclass
 class VerifierOptions:
