@@ -23,6 +23,8 @@ import numpy as np
 
 from . import __version__
 from .control import GridSolution, lqr, tvlqr
+from .funnels.verifiers import get_verifier
+from .integrate import rk4_step
 from .stopping import NEVER, StopCondition
 from .systems import System, get_system
 from .trajectory import Segment, Trajectory
@@ -115,33 +117,27 @@ class Extension:
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
                   rng: np.random.Generator, stop: StopCondition = NEVER) -> np.ndarray:
-    if opts.verifier == "sampling":
-        return ver.sampling_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
-    if opts.verifier == "simulation":
-        if _falsifies(sys, opts):
-            # falsified later by the samples it holds (see BuildOptions.tree_falsification)
-            rho = np.full(len(sol.t), opts.verifier_options.sim_rho_init)
-            rho[-1] = rho_final
-            return rho
-        return ver.simulation_rho(sys, sol, rho_final, opts.verifier_options, rng, stop)
-    if opts.verifier == "sos":
-        from .sos import sos_rho
-        return sos_rho(sys, sol, rho_final, opts.verifier_options, rng, abort=stop)
-    raise ValueError(f"unknown verifier {opts.verifier!r}")
+    """rho on one branch's grid by the build's verifier (:func:`lqrtree.funnels.verifiers.get_verifier`)."""
+    if _falsifies(sys, opts):
+        # falsified later by the samples it holds (see BuildOptions.tree_falsification)
+        rho = np.full(len(sol.t), opts.verifier_options.sim_rho_init)
+        rho[-1] = rho_final
+        return rho
+    return get_verifier(opts.verifier).branch(sys, sol, rho_final, opts.verifier_options, rng, stop)
 
 
 def _falsifies(sys: System, opts: BuildOptions) -> bool:
     # not on walkers: measured (seed 0, 600 s, 203 nodes), 2 of 961 samples reached the cycle under
     # the tree and 1000 evaluation states gave success 0.002 against 0.124 for the gait's own
     # controller: large fresh funnels around a gait take every state off it
-    return opts.verifier == "simulation" and opts.tree_falsification and not sys.hybrid
+    return get_verifier(opts.verifier).falsifies_by_tree and opts.tree_falsification and not sys.hybrid
 
 
 def _to_goal(sys: System, opts: BuildOptions) -> bool:
     # walkers' branches certified by rollouts to the goal (lqrtree.funnels.rollout)
     if opts.walker_rollouts not in ("parent", "goal"):
         raise ValueError(f"unknown walker_rollouts {opts.walker_rollouts!r} (parent or goal)")
-    return bool(sys.hybrid) and opts.verifier == "simulation" and opts.walker_rollouts == "goal"
+    return bool(sys.hybrid) and get_verifier(opts.verifier).falsifies_by_tree and opts.walker_rollouts == "goal"
 
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
@@ -160,14 +156,7 @@ def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree
                           verifier=opts.verifier).tree()
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
-    vo = opts.verifier_options
-    if opts.verifier == "sampling":
-        rho = ver.sampling_goal_rho(sys, xg, ug, S, K, vo, rng)
-    elif opts.verifier == "simulation":
-        rho = ver.simulation_goal_rho(sys, xg, ug, S, K, vo, rng)
-    else:
-        from .sos import sos_goal_rho
-        rho = sos_goal_rho(sys, xg, ug, S, K, vo)
+    rho = get_verifier(opts.verifier).goal(sys, xg, ug, S, K, opts.verifier_options, rng)
     two = lambda a: np.stack([a, a])
     sol = GridSolution(np.array([0.0, 1.0]), two(xg), two(ug), np.zeros((2, sys.n)), two(S),
                        np.zeros((2, sys.n, sys.n)), two(K))
@@ -205,18 +194,14 @@ def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray
     for k in range(G - 1):
         h = sol.t[k + 1] - sol.t[k]
 
-        def fcl(xx, a):
+        def control(xx, a):
             x0 = (1 - a) * sol.x0[k] + a * sol.x0[k + 1]
             u0 = (1 - a) * sol.u0[k] + a * sol.u0[k + 1]
             Kk = (1 - a) * sol.K[k] + a * sol.K[k + 1]
-            u = sys.saturate(u0 - Kk @ sys.wrap(xx - x0))
-            return sys.f(xx, u), u
+            return sys.saturate(u0 - Kk @ sys.wrap(xx - x0))
 
-        k1, U[k] = fcl(x, 0.0)
-        k2, _ = fcl(x + 0.5 * h * k1, 0.5)
-        k3, _ = fcl(x + 0.5 * h * k2, 0.5)
-        k4, _ = fcl(x + h * k3, 1.0)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        U[k] = control(x, 0.0)
+        x = rk4_step(lambda xx, a: sys.f(xx, control(xx, a)), x, h)
         X[k + 1] = x
     U[-1] = sys.saturate(sol.u0[-1] - sol.K[-1] @ sys.wrap(X[-1] - sol.x0[-1]))
     miss = sys.wrap(X[-1] - target)
@@ -277,22 +262,25 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     return Extension(True, Outcome.ADDED, [sols[0]], [r], int(rows[j]), tm)
 
 
-def _snapshot(tree: Tree):
+def snapshot(tree: Tree):
+    """What an extension needs of the tree (:func:`extend`'s arguments after the system): the
+    rows with a funnel (x0, S, rho, their flat row numbers) and, for walkers, the ``links`` that
+    :func:`advance` and :func:`tree_guess` follow along the tree."""
     fl = tree.flat()
-    rows = np.nonzero(fl["rho"] > 0)[0]
-    snap = (fl["x0"][rows], fl["S"][rows], fl["rho"][rows], rows)
+    rows = np.nonzero(fl.rho > 0)[0]
+    snap = (fl.x0[rows], fl.S[rows], fl.rho[rows], rows)
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = {"tree": tree, "offsets": fl["offsets"], "t": fl["t"], "x0": fl["x0"], "u0": fl["u0"], "xd0": fl["xd0"],
-             "S": fl["S"], "rho": fl["rho"],
+    links = {"tree": tree, "offsets": fl.offsets, "t": fl.t, "x0": fl.x0, "u0": fl.u0, "xd0": fl.xd0,
+             "S": fl.S, "rho": fl.rho,
              "next_piece": np.array([p.next_piece for p in tree.pieces]),
              "next_index": np.array([p.next_index for p in tree.pieces]),
              "impact": np.array([p.impact for p in tree.pieces])}
     return snap + (links,)
 
 
-def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
+def advance(links: dict, row: int, lead: float, max_impacts: int = 1):
     """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed
     piece by piece, impacts crossed), stopping early rather than crossing a second impact."""
     offs = links["offsets"]
@@ -317,7 +305,7 @@ def _advance(links: dict, row: int, lead: float, max_impacts: int = 1):
         piece = nxt
 
 
-def _tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
+def tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
     """An initial guess that walks: the tree's own motion along ``path`` (one segment per piece
     passed), offset by the sample's deviation fading out over the first segment."""
     segs, t0 = [], 0.0
@@ -357,11 +345,11 @@ def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop:
         tg = links["t"][a:b]
     tried, res, target = set(), None, -1
     for lead in opts.leads_s:
-        target, path, impacts = _advance(links, j, lead, max_impacts=opts.max_strikes)
+        target, path, impacts = advance(links, j, lead, max_impacts=opts.max_strikes)
         if target in tried or links["rho"][target] <= 0:
             continue                     # the tree ends before this lead, or outside its funnels
         tried.add(target)
-        guess = _tree_guess(sys, links, path, x_s)
+        guess = tree_guess(sys, links, path, x_s)
         if not on_gait:
             res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
                             rng=rng, guess=guess, abort=stop)
@@ -421,7 +409,7 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
             rhos[i] = ver.hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
                                      (vo.rho_floor, 1e3 * float(rhos[i + 1][0])),
                                      piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng, stop),
-                                     sos_jump=opts.verifier == "sos", stop=stop)
+                                     jump_ok=get_verifier(opts.verifier).jump_ok, stop=stop)
     except Exception as exc:
         tm["verify"] = time.perf_counter() - t
         return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
@@ -504,20 +492,96 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`)."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
-    if opts.verifier not in ver.VERIFIERS:
-        raise ValueError(f"unknown verifier {opts.verifier!r} (choose from {', '.join(ver.VERIFIERS)})")
+    get_verifier(opts.verifier)          # an unknown name is an error before any work
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
-    rng = np.random.default_rng(opts.seed)
-    queue: deque = deque()           # falsification: drawn samples with their rollouts' verdicts
-    if resume is not None:
-        tree, state = resume[0].copy(), resume[1]
-        rep = _report_from(state.report)
-        rng.bit_generator.state = state.rng_state
-        streak = state.streak
-        queue.extend((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
-        t_start = time.perf_counter() - rep.wall_time_s
+    run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
+    run.tree.meta = {**run.tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
+    if run.falsify:
+        run.tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
+    if _to_goal(sys, opts):
+        run.tree.meta["branch_funnels"] = "rollouts to the goal"   # see BatchPolicy.commit
+    if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
+        run.save(checkpoint)
+    last_ck = time.perf_counter()
+    from .parallel import make_executor
+    pool = make_executor(opts.workers, executor, address)
+    previous = _catch_sigint(stop)
+    try:
+        while run.going(stop):
+            if run.falsify and not run.queue:
+                run.refill()
+            # where a cut-short batch takes the build back to, so that a resume draws it again
+            # (the exclusions it made are made again, to no further effect)
+            mark = run.mark()
+            batch = run.draw()
+            if not batch:
+                continue
+            snap = snapshot(run.tree)
+            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
+            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
+                               stop=stop)
+            if results is None or stop():
+                run.rewind(mark)         # interrupted or out of time: a cut-short batch does not count
+                break
+            run.add(batch, results)
+            if progress is not None:
+                progress(run.rep, run.streak, opts.max_iter)
+            if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
+                run.save(checkpoint)
+                last_ck = time.perf_counter()
+        run.rep.converged = run.streak >= opts.max_iter
+    except KeyboardInterrupt:
+        run.rep.interrupted = True
+    finally:
+        pool.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    if stop.interrupted:
+        run.rep.interrupted = True
+        run.rep.converged = False
+    run.rep.nodes = run.tree.n_nodes
+    if checkpoint is not None:
+        run.save(checkpoint)
     else:
+        _finish(run.rep, run.t_start)
+        run.tree.meta["build_report"] = run.rep.to_json()
+    return run.tree, run.rep
+
+
+def _catch_sigint(stop: StopCondition):
+    """In the main thread, the first Ctrl-C sets ``stop``'s interrupt (the build ends after the
+    batch) and a second one stops right now; returns the handler it replaced (None: none set)."""
+    if threading.current_thread() is not threading.main_thread() or stop.interrupt is None:
+        return None
+
+    def on_sigint(signum, frame):
+        if stop.interrupted:             # a second Ctrl-C: stop right now
+            raise KeyboardInterrupt
+        stop.interrupt.set()
+    return signal.signal(signal.SIGINT, on_sigint)
+
+
+@dataclass
+class _Run:
+    """A build under way: its tree, report, sampler and the run of consecutive covered-or-failed
+    samples (what :class:`BuildState` saves), and (tree falsification) the drawn samples with
+    their rollouts' verdicts not yet used."""
+
+    sys: System
+    opts: BuildOptions
+    tree: Tree
+    rep: BuildReport
+    rng: np.random.Generator
+    streak: int
+    queue: deque
+    t_start: float
+
+    def __post_init__(self):
+        self.falsify = _falsifies(self.sys, self.opts)
+
+    @classmethod
+    def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None) -> "_Run":
         t_start = time.perf_counter()
         rep = BuildReport(sys.name, opts.verifier, opts.seed)
         tv = time.perf_counter()
@@ -526,123 +590,99 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         else:
             tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
         rep.time_breakdown_s["verify"] += time.perf_counter() - tv
-        streak = 0
-    tree.meta = {**tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
-    falsify = _falsifies(sys, opts)
-    if falsify:
-        tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
-    if _to_goal(sys, opts):
-        tree.meta["branch_funnels"] = "rollouts to the goal"   # see BatchPolicy.commit
+        return cls(sys, opts, tree, rep, np.random.default_rng(opts.seed), 0, deque(), t_start)
 
-    def save():
-        _finish(rep, t_start)
-        tree.meta["build_report"] = rep.to_json()
-        state = BuildState(rng.bit_generator.state, streak, rep.to_json(),
-                           [[x.tolist(), bool(h), bool(r)] for x, h, r in queue])
-        checkpoint(tree, rep, state)
+    @classmethod
+    def resumed(cls, sys: System, opts: BuildOptions, tree: Tree, state: BuildState) -> "_Run":
+        rng = np.random.default_rng(opts.seed)
+        rep = _report_from(state.report)
+        rng.bit_generator.state = state.rng_state
+        queue = deque((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
+        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, time.perf_counter() - rep.wall_time_s)
 
-    if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
-        save()
-    last_ck = time.perf_counter()
-    from .parallel import make_executor
-    pool = make_executor(opts.workers, executor, address)
-    previous = None
-    if threading.current_thread() is threading.main_thread() and stop.interrupt is not None:
-        def on_sigint(signum, frame):
-            if stop.interrupted:         # a second Ctrl-C: stop right now
-                raise KeyboardInterrupt
-            stop.interrupt.set()
-        previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        while (streak < opts.max_iter and rep.samples < opts.max_samples and tree.n_nodes < opts.max_nodes
-               and not stop()):
-            batch = []
-            if falsify and not queue:
-                t = time.perf_counter()
-                queue.extend(_falsification_block(tree, sys, rng, opts.falsify_block))
-                rep.time_breakdown_s["verify"] += time.perf_counter() - t
-            # where a cut-short batch takes the build back to, so that a resume draws it again
-            # (the exclusions it made are made again, to no further effect)
-            mark = (rng.bit_generator.state, streak, _counts(rep), list(queue))
-            while len(batch) < opts.workers and rep.samples < opts.max_samples:
-                if falsify:
-                    if not queue:
-                        break
-                    x_s, held, reached = queue.popleft()
-                    rep.samples += 1
-                    if held and reached:
-                        rep.samples_inside += 1
-                        streak += 1
-                        if streak >= opts.max_iter:
-                            break
-                        continue
-                    if held:
-                        rep.samples_falsified += 1
-                        tree.exclude(x_s, opts.verifier_options.shrink)
-                    batch.append((x_s, [opts.seed, rep.samples]))
-                    continue
-                x_s = sys.sample_states(sys.sample_region, rng)
+    def going(self, stop: StopCondition) -> bool:
+        o = self.opts
+        return (self.streak < o.max_iter and self.rep.samples < o.max_samples
+                and self.tree.n_nodes < o.max_nodes and not stop())
+
+    def save(self, checkpoint) -> None:
+        _finish(self.rep, self.t_start)
+        self.tree.meta["build_report"] = self.rep.to_json()
+        state = BuildState(self.rng.bit_generator.state, self.streak, self.rep.to_json(),
+                           [[x.tolist(), bool(h), bool(r)] for x, h, r in self.queue])
+        checkpoint(self.tree, self.rep, state)
+
+    def refill(self) -> None:
+        t = time.perf_counter()
+        self.queue.extend(_falsification_block(self.tree, self.sys, self.rng, self.opts.falsify_block))
+        self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
+
+    def mark(self):
+        return self.rng.bit_generator.state, self.streak, _counts(self.rep), list(self.queue)
+
+    def rewind(self, mark) -> None:
+        self.rng.bit_generator.state, self.streak, counts, pending = mark
+        for k, v in counts.items():
+            setattr(self.rep, k, v)
+        self.queue.clear()
+        self.queue.extend(pending)
+
+    def _covered(self) -> bool:
+        """Count a covered sample; True once the run of them ends the build."""
+        self.rep.samples_inside += 1
+        self.streak += 1
+        return self.streak >= self.opts.max_iter
+
+    def draw(self) -> list:
+        """Up to ``workers`` samples to connect, with their extension seeds: drawn from the
+        sampling region and skipped when covered, or (tree falsification) taken from the queue,
+        the held ones that the tree took to the goal counted as covered and the others excluded
+        from the funnels that held them."""
+        opts, rep, batch = self.opts, self.rep, []
+        while len(batch) < opts.workers and rep.samples < opts.max_samples:
+            if self.falsify:
+                if not self.queue:
+                    break
+                x_s, held, reached = self.queue.popleft()
                 rep.samples += 1
-                if opts.skip_covered and tree.contains(x_s):
-                    rep.samples_inside += 1
-                    streak += 1
-                    if streak >= opts.max_iter:
+                if held and reached:
+                    if self._covered():
                         break
                     continue
+                if held:
+                    rep.samples_falsified += 1
+                    self.tree.exclude(x_s, opts.verifier_options.shrink)
                 batch.append((x_s, [opts.seed, rep.samples]))
-            if not batch:
                 continue
-            snap = _snapshot(tree)
-            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
-            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
-                               stop=stop)
-            if results is None or stop():
-                # interrupted or out of time: a cut-short batch does not count
-                rng.bit_generator.state, streak, counts, pending = mark
-                for k, v in counts.items():
-                    setattr(rep, k, v)
-                queue.clear()
-                queue.extend(pending)
-                break
-            for (x_s, _), ext in zip(batch, results):
-                for k, v in ext.timings.items():
-                    rep.time_breakdown_s[k] += v
-                # a branch planned against the snapshot is still valid: the tree only grows
-                if ext.success and (falsify or not (opts.skip_covered and tree.contains(x_s))):
-                    tree.add_node(ext.sols, ext.rhos, ext.parent_row,
-                                  impacts=[True] * (len(ext.sols) - 1))
-                    streak = 0
-                elif ext.success:
-                    rep.samples_inside += 1
-                    streak += 1
-                else:
-                    rep.samples_failed += 1
-                    key = ext.outcome.value
-                    rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
-                    streak += 1
-            rep.nodes = tree.n_nodes
-            if progress is not None:
-                progress(rep, streak, opts.max_iter)
-            if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
-                save()
-                last_ck = time.perf_counter()
-        rep.converged = streak >= opts.max_iter
-    except KeyboardInterrupt:
-        rep.interrupted = True
-    finally:
-        pool.close()
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-    if stop.interrupted:
-        rep.interrupted = True
-        rep.converged = False
-    rep.nodes = tree.n_nodes
-    if checkpoint is not None:
-        save()
-    else:
-        _finish(rep, t_start)
-        tree.meta["build_report"] = rep.to_json()
-    return tree, rep
+            x_s = self.sys.sample_states(self.sys.sample_region, self.rng)
+            rep.samples += 1
+            if opts.skip_covered and self.tree.contains(x_s):
+                if self._covered():
+                    break
+                continue
+            batch.append((x_s, [opts.seed, rep.samples]))
+        return batch
+
+    def add(self, batch: list, results: list) -> None:
+        """The batch's extensions in sample order: branches added, failures counted."""
+        opts, rep, tree = self.opts, self.rep, self.tree
+        for (x_s, _), ext in zip(batch, results):
+            for k, v in ext.timings.items():
+                rep.time_breakdown_s[k] += v
+            # a branch planned against the snapshot is still valid: the tree only grows
+            if ext.success and (self.falsify or not (opts.skip_covered and tree.contains(x_s))):
+                tree.add_node(ext.sols, ext.rhos, ext.parent_row,
+                              impacts=[True] * (len(ext.sols) - 1))
+                self.streak = 0
+            elif ext.success:
+                rep.samples_inside += 1
+                self.streak += 1
+            else:
+                rep.samples_failed += 1
+                key = ext.outcome.value
+                rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
+                self.streak += 1
+        rep.nodes = tree.n_nodes
 
 
 def _falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int):

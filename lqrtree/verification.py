@@ -7,7 +7,8 @@
   from states drawn inside it, and shrink it to exclude every rollout that misses the end set.
 * ``sos`` — sums of squares on a Taylor model (see :mod:`lqrtree.sos`).
 
-Every verifier returns a rho array on the branch grid with rho[-1] = the end set's level.
+Every verifier returns a rho array on the branch grid with rho[-1] = the end set's level.  The
+planner and the cycle's goal reach them by name through :mod:`lqrtree.funnels.verifiers`.
 """
 from __future__ import annotations
 
@@ -17,10 +18,9 @@ import numpy as np
 
 from .control import GridSolution
 from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_directions
+from .integrate import rk4_step
 from .stopping import NEVER, StopCondition
 from .systems.base import System
-
-VERIFIERS = ("sampling", "simulation", "sos")
 
 
 @dataclass
@@ -157,11 +157,7 @@ def _rollout_branch(sys: System, sol: GridSolution, X: np.ndarray, k0: np.ndarra
             u = sys.saturate(u0 - sys.wrap(xx - x0) @ Kk.T)
             return sys.f(xx, u)
 
-        k1 = fcl(xa, 0.0)
-        k2 = fcl(xa + 0.5 * h * k1, 0.5)
-        k3 = fcl(xa + 0.5 * h * k2, 0.5)
-        k4 = fcl(xa + h * k3, 1.0)
-        x[active] = xa + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x[active] = rk4_step(fcl, xa, h)
         out[active, k + 1] = x[active]
     return out
 
@@ -205,15 +201,16 @@ def simulation_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarr
     slow = float(np.max(np.linalg.eigvals(A - B @ K).real))
     horizon = opt.goal_horizon_s if slow >= 0 else max(opt.goal_horizon_s, 8.0 / -slow)
     steps = int(horizon / dt)
+
+    def fcl(xx, s):
+        return sys.f(xx, sys.saturate(u0 - sys.wrap(xx - x0) @ K.T))
+
     for _ in range(opt.sim_rounds):
         X = x0 + ellipsoid_samples(S, rho, opt.sim_samples, rng)
         V0 = np.einsum("bi,ij,bj->b", X - x0, S, X - x0)
         x = X.copy()
         for _ in range(steps):
-            def fcl(xx):
-                return sys.f(xx, sys.saturate(u0 - sys.wrap(xx - x0) @ K.T))
-            k1 = fcl(x); k2 = fcl(x + 0.5 * dt * k1); k3 = fcl(x + 0.5 * dt * k2); k4 = fcl(x + dt * k3)
-            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x = rk4_step(fcl, x, dt)
         d = sys.wrap(x - x0)
         Vf = np.einsum("bi,ij,bj->b", d, S, d)
         # converged: ended well inside, at a small fraction of where it started
@@ -256,7 +253,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         X = X[sys.admissible(X)]          # a foot below the ground is no state to certify
         pol = BatchPolicy(mini, relookup=False)
         pol.reset(len(X))
-        pol.start_at(np.full(len(X), fl["offsets"][0] + k0))
+        pol.start_at(np.full(len(X), fl.offsets[0] + k0))
         duration = (GA - 1 - k0 + w_post) * h
         dt = min(sys.control_dt, h)
         steps = max(1, int(np.ceil(duration / dt)))
@@ -265,11 +262,11 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         # where each closed loop stands on its own clock after the run
         pol(roll.t[-1], xe)
         tau = roll.t[-1] + pol.offset
-        i0, i1, a = pol._interp(tau)
-        x0 = (1 - a[:, None]) * fl["x0"][i0] + a[:, None] * fl["x0"][i1]
+        i0, i1, a = pol.rows_at(tau)
+        x0 = (1 - a[:, None]) * fl.x0[i0] + a[:, None] * fl.x0[i1]
         d = sys.wrap(xe - x0)
-        V = np.einsum("bi,bij,bj->b", d, fl["S"][i0], d)
-        rho = (1 - a) * fl["rho"][i0] + a * fl["rho"][i1]
+        V = np.einsum("bi,bij,bj->b", d, fl.S[i0], d)
+        rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         struck = roll.impacts >= 1
         ok = struck & ~roll.fallen & (V <= rho)
         if not cycle:
@@ -298,13 +295,15 @@ def sos_jump_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution,
 
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
                opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
-               piece_rho=None, sos_jump: bool = False, stop: StopCondition = NEVER) -> np.ndarray:
+               piece_rho=None, jump_ok=None, stop: StopCondition = NEVER) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
     found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
     the planner passes the build's verifier), passes the impact check into B's funnel.
     ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized).
-    ``sos_jump``: the SoS jump condition (:func:`sos_jump_ok`) first; the rollouts through the
-    real strike then guard what it does not cover (strikes later than the nominal's).
+    ``jump_ok(sys, A, rhoA, B, rhoB, opt)``: the verifier's own jump condition, checked first
+    (:meth:`lqrtree.funnels.verifiers.Verifier.jump_ok`; the ``sos`` verifier's is
+    :func:`sos_jump_ok`); the rollouts through the real strike then guard what it does not cover
+    (strikes later than the nominal's).
     Raises :class:`lqrtree.stopping.Stopped` between levels once ``stop`` holds."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
@@ -320,7 +319,7 @@ def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray |
             return None
         if not rA[0] > opt.rho_floor:
             return None
-        if sos_jump and not sos_jump_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt):
+        if jump_ok is not None and not jump_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt):
             return None
         return rA if impact_window_ok(sys, A, rA, B, rA if rhoB is None else rhoB, opt, rng) else None
 

@@ -122,7 +122,7 @@ def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker,
     path = tmp_path / "tree.npz"
     tree.save(str(path))
     back = lqrtree.load(str(path))
-    np.testing.assert_array_equal(back.flat()["rho"], tree.flat()["rho"])
+    np.testing.assert_array_equal(back.flat().rho, tree.flat().rho)
     # every planned strike is a downward crossing of the guard, as the simulator's (and a foot's),
     # with the swing leg in front (a real strike, not the walker stepping backwards)
     for p in tree.pieces:
@@ -145,9 +145,9 @@ def test_a_foot_below_the_ground_is_in_no_funnel(small_tree, walker):
     rng = np.random.default_rng(5)
     pre = [i for i, p in enumerate(tree.pieces) if p.impact and p.node != 0]
     assert pre
-    X = np.concatenate([fl["x0"][fl["offsets"][i + 1] - 2]
-                        + ellipsoid_samples(fl["S"][fl["offsets"][i + 1] - 2],
-                                            fl["rho"][fl["offsets"][i + 1] - 2], 200, rng) for i in pre])
+    X = np.concatenate([fl.x0[fl.offsets[i + 1] - 2]
+                        + ellipsoid_samples(fl.S[fl.offsets[i + 1] - 2],
+                                            fl.rho[fl.offsets[i + 1] - 2], 200, rng) for i in pre])
     beyond = ~walker.admissible(X)
     assert beyond.sum() >= 20          # near the strike, a good share of each ellipsoid is past it
     assert not any(tree.contains(x) for x in X[beyond])
@@ -181,10 +181,10 @@ def test_states_in_no_funnel_follow_the_funnel_of_least_v_over_rho(small_tree, w
     rows = pol.lookup(X[outside])
     fl = tree.flat()
     for x, r in zip(X[outside], rows):
-        ratio = tree.values(x) / np.where(fl["rho"] > 0, fl["rho"], np.nan)
+        ratio = tree.values(x) / np.where(fl.rho > 0, fl.rho, np.nan)
         assert ratio[r] == np.nanmin(ratio)
     root = BatchPolicy(tree, root_only=True).lookup(X[outside])
-    assert all(tree.pieces[p].node == 0 for p in fl["piece"][root])
+    assert all(tree.pieces[p].node == 0 for p in fl.piece[root])
 
 
 def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, monkeypatch):
@@ -192,7 +192,7 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
     from lqrtree.trajopt import CollocationResult
     shaped = goal.funnel
     tree = goal.tree()
-    snap = planner._snapshot(tree)
+    snap = planner.snapshot(tree)
     targets = []
 
     def failing(sys, x_start, x_end, **kw):
@@ -206,7 +206,7 @@ def test_a_walker_extension_tries_each_lead_once_before_it_fails(walker, goal, m
     assert len(targets) == len(opts.leads_s) >= 2
     # each lead plans onto a different point of the gait, further along it
     fl = tree.flat()
-    rows = [int(np.argmin(np.abs(fl["x0"] - x).sum(1))) for x in targets]
+    rows = [int(np.argmin(np.abs(fl.x0 - x).sum(1))) for x in targets]
     assert len(set(rows)) == len(rows)
 
 
@@ -289,7 +289,7 @@ def phase_branch(walker, goal):
     certified by rollouts to the goal (lqrtree.funnels.rollout)."""
     from lqrtree import planner
     tree = goal.tree()
-    snap = planner._snapshot(tree)
+    snap = planner.snapshot(tree)
     opts = build_options(walker, verifier="simulation", walker_rollouts="goal", goal_end="phase",
                          max_strikes=2, leads_s=(0.3, 0.6, 0.9))
     x_s = goal.funnel.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
@@ -301,9 +301,9 @@ def test_a_branch_ends_anywhere_near_the_gait_on_one_of_its_rows(walker, phase_b
     tree, x_s, ext = phase_branch
     assert ext.success, ext.reason
     fl = tree.flat()
-    assert tree.pieces[fl["piece"][ext.parent_row]].node == 0
+    assert tree.pieces[fl.piece[ext.parent_row]].node == 0
     np.testing.assert_allclose(ext.sols[0].x0[0], x_s, atol=1e-6)
-    np.testing.assert_allclose(ext.sols[-1].x0[-1], fl["x0"][ext.parent_row], atol=1e-5)
+    np.testing.assert_allclose(ext.sols[-1].x0[-1], fl.x0[ext.parent_row], atol=1e-5)
     # its funnel is one level along the whole branch, as the rollouts certified it
     assert len({float(r.max()) for r in ext.rhos} | {float(r.min()) for r in ext.rhos}) == 1
 
@@ -312,9 +312,9 @@ def test_the_chain_keeps_the_goal_and_the_path_down_to_it(walker, small_tree):
     from lqrtree.funnels.rollout import chain
     tree, _ = small_tree
     fl = tree.flat()
-    last = len(fl["t"]) - 1                       # the newest branch's last row
+    last = len(fl.t) - 1                       # the newest branch's last row
     sub, r = chain(tree, last)
-    np.testing.assert_array_equal(sub.flat()["x0"][r], fl["x0"][last])
+    np.testing.assert_array_equal(sub.flat().x0[r], fl.x0[last])
     goal_pieces = sum(p.node == 0 for p in tree.pieces)
     assert sum(p.node == 0 for p in sub.pieces) == goal_pieces
     # every piece of the sub-tree hands over inside it, and its branch pieces lead to the goal
@@ -330,12 +330,12 @@ def test_states_inside_a_rollout_funnel_walk_into_the_gait(walker, phase_branch)
     t.meta["branch_funnels"] = "rollouts to the goal"
     t.add_node(ext.sols, ext.rhos, ext.parent_row, impacts=[True] * (len(ext.sols) - 1))
     fl = t.flat()
-    rows = np.nonzero(np.array([t.pieces[p].node for p in fl["piece"]]) == 1)[0]
+    rows = np.nonzero(np.array([t.pieces[p].node for p in fl.piece]) == 1)[0]
     rng = np.random.default_rng(11)
     X = []
     while len(X) < 60:                            # fresh states, not the certificate's
         r = rows[rng.integers(len(rows))]
-        x = fl["x0"][r] + ellipsoid_samples(fl["S"][r], fl["rho"][r], 1, rng)[0]
+        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
         if walker.admissible(x) and t.contains(x):
             X.append(x)
     ok = goal_success(t, rollouts(t, np.array(X)))

@@ -187,7 +187,7 @@ def test_branch_without_feedback_is_rejected(branch, rng):
 
 def test_failed_programs_reject_the_branch_with_a_reason(branch, rng, monkeypatch):
     p, sol = branch
-    monkeypatch.setattr(sos._Sdp, "solve", lambda self, chain, blk: (None, "forced failure"))
+    monkeypatch.setattr(sos.Sdp, "solve", lambda self, chain, blk: (None, "forced failure"))
     with pytest.raises(sos.SosFailure, match="forced failure"):
         sos.sos_rho(p, sol, 1.0, VerifierOptions(), rng)
     with pytest.raises(sos.SosFailure):
@@ -208,7 +208,7 @@ def test_planner_counts_a_failed_sos_branch(monkeypatch):
 
     monkeypatch.setattr(sos, "sos_rho", boom)
     # a sample the collocation connects (seeded): the branch reaches the verifier, which rejects it
-    ext = extend(p, fl["x0"], fl["S"], fl["rho"], np.arange(len(fl["rho"])), np.array([2.6, 0.5]), 0, opts)
+    ext = extend(p, fl.x0, fl.S, fl.rho, np.arange(len(fl.rho)), np.array([2.6, 0.5]), 0, opts)
     assert not ext.success and calls
     assert ext.reason == "verification failed (SosFailure: no level certified (test))"
     # a build counts every such branch as a failed sample, by reason, and grows nothing

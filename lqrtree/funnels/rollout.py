@@ -42,7 +42,7 @@ def chain(tree, row: int):
     and the row's index in it."""
     from ..tree import Tree
     fl = tree.flat()
-    p, idx = int(fl["piece"][row]), int(fl["index"][row])
+    p, idx = int(fl.piece[row]), int(fl.index[row])
     keep = [i for i, q in enumerate(tree.pieces) if q.node == 0]
     q = p
     while tree.pieces[q].node != 0 and q not in keep:
@@ -76,16 +76,16 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
     first = sum(len(p.sol.t) for p in sub.pieces)
     sub.add_node(list(sols), [np.ones(len(s.t)) for s in sols], t_row, impacts=[True] * (len(sols) - 1))
     fl = sub.flat()
-    rows = np.arange(first, len(fl["t"]))
+    rows = np.arange(first, len(fl.t))
     levels = np.asarray(opt.levels, float)
     K, J = opt.samples, len(levels)
     r = rows[rng.integers(len(rows), size=K)]
     d = rng.standard_normal((K, sys.n))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    X = [fl["x0"][first][None]]                      # the nominal itself first
+    X = [fl.x0[first][None]]                      # the nominal itself first
     R = [np.array([first])]
     for lv in levels:
-        X.append(boundary_states(sys, fl["x0"][r], fl["S"][r], lv, d))
+        X.append(boundary_states(sys, fl.x0[r], fl.S[r], lv, d))
         R.append(r)
     ok = _succeeds(sub, np.concatenate(X), np.concatenate(R))
     if not ok[0]:
@@ -102,7 +102,7 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
         d = rng.standard_normal((opt.confirm, sys.n))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         scale = np.where(np.arange(opt.confirm) < opt.confirm // 3, rng.uniform(0, 1, opt.confirm) ** (1 / sys.n), 1.0)
-        Xc = boundary_states(sys, fl["x0"][r], fl["S"][r], lv, d * scale[:, None])
+        Xc = boundary_states(sys, fl.x0[r], fl.S[r], lv, d * scale[:, None])
         good = _succeeds(sub, Xc, r)
         failed += int((~good).sum())
         if good.all():
