@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import rk4_kernel
 from .systems.base import System
 
 
@@ -27,6 +28,9 @@ class Rollout:
 
 
 def _rk4(sys: System, x: np.ndarray, u: np.ndarray, h) -> np.ndarray:
+    kernel = rk4_kernel(sys) if np.ndim(x) == 2 and np.shape(u) == (len(x), sys.m) else None
+    if kernel is not None:            # compiled, the same arithmetic (lqrtree.kernels)
+        return kernel(x, u, h)
     h = np.asarray(h)[..., None] if np.ndim(h) else h
     k1 = sys.f(x, u)
     k2 = sys.f(x + 0.5 * h * k1, u)

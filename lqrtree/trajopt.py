@@ -287,11 +287,15 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         # the retry starts from a longer duration: slow, gentle motions are feasible more often
         T_guess = 0.5 * (lo + hi) if variant == 0 else lo + 0.8 * (hi - lo)
         mid, half = 0.5 * (sys.u_max + sys.u_min), 0.5 * (sys.u_max - sys.u_min)
+        # the retry's inputs are the middle of their range, no noise: from rest the pendulum's
+        # swing-up failed from 3 of 10 random-input guesses (SNOPT: locally infeasible), and from
+        # none of 10 zero-input ones (benchmarks/components.py)
+        scale = opt.guess_input_scale if variant == 0 else 0.0
         k = 0
         for s in range(nseg):
             N = lay.knots[s]
             z0[lay.x_idx[s]] = line[k:k + N]; k += N
-            z0[lay.u_idx[s]] = mid + opt.guess_input_scale * half * vrng.uniform(-1, 1, size=(N, m))
+            z0[lay.u_idx[s]] = mid + scale * half * vrng.uniform(-1, 1, size=(N, m))
             z0[lay.T_idx[s]] = T_guess
         return z0
 

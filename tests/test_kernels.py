@@ -1,0 +1,54 @@
+"""The compiled RK4 step (lqrtree.kernels) against the numpy one it replaces: the same numbers."""
+import numpy as np
+import pytest
+
+from lqrtree import kernels, simulation
+from lqrtree.systems import get_system
+from lqrtree.systems.compass_gait import CompassGait
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
+
+
+def _numpy_rk4(monkeypatch):
+    monkeypatch.setattr(simulation, "rk4_kernel", lambda sys: None)
+
+
+def test_kernel_step_matches_numpy(monkeypatch):
+    rng = np.random.default_rng(0)
+    for sys_ in (get_system("compass-gait"), CompassGait(mass_hip=7.0, mass_leg=3.0, a=0.6, b=0.4, gravity=9.81)):
+        X = rng.uniform([-1.2, -1.2, -4, -4], [1.2, 1.2, 4, 4], size=(300, 4))
+        U = rng.uniform(-20, 20, size=(300, 1))
+        H = rng.uniform(0.0, 0.01, size=300)
+        step = kernels.rk4_kernel(sys_)
+        assert step is not None
+        fast = [simulation._rk4(sys_, X, U, 0.005), simulation._rk4(sys_, X, U, H)]
+        with monkeypatch.context() as m:
+            _numpy_rk4(m)
+            slow = [simulation._rk4(sys_, X, U, 0.005), simulation._rk4(sys_, X, U, H)]
+        for a, b in zip(fast, slow):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_kernel_only_for_the_compass_gaits_own_f():
+    class Other(CompassGait):
+        def f(self, x, u):
+            return super().f(x, u)
+    assert kernels.rk4_kernel(Other()) is None
+    assert kernels.rk4_kernel(get_system("pendulum")) is None
+
+
+def test_hybrid_rollouts_unchanged(monkeypatch):
+    # open loop with a torque that makes the walker strike: impacts, their times and the states
+    w = get_system("compass-gait")
+    rng = np.random.default_rng(1)
+    X0 = np.array([0.2, -0.2, -1.2, 0.9]) + rng.uniform(-0.05, 0.05, size=(40, 4))
+    pol = lambda t, X: np.tile([[np.sin(3 * t)]], (len(X), 1))     # noqa: E731
+    fast = simulation.simulate(w, pol, X0, 1.5, 0.005)
+    _numpy_rk4(monkeypatch)
+    slow = simulation.simulate(w, pol, X0, 1.5, 0.005)
+    assert fast.impacts.sum() >= 20
+    np.testing.assert_array_equal(fast.impacts, slow.impacts)
+    np.testing.assert_array_equal(fast.fallen, slow.fallen)
+    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-10)
+    for a, b in zip(fast.impact_times, slow.impact_times):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
