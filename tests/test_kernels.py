@@ -4,6 +4,7 @@ import pytest
 
 from lqrtree import kernels, simulation
 from lqrtree.systems import get_system
+from lqrtree.systems.cart_pole import CartPole
 from lqrtree.systems.compass_gait import CompassGait
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed")
@@ -15,7 +16,8 @@ def _numpy_rk4(monkeypatch):
 
 def test_kernel_step_matches_numpy(monkeypatch):
     rng = np.random.default_rng(0)
-    for sys_ in (get_system("compass-gait"), CompassGait(mass_hip=7.0, mass_leg=3.0, a=0.6, b=0.4, gravity=9.81)):
+    for sys_ in (get_system("compass-gait"), CompassGait(mass_hip=7.0, mass_leg=3.0, a=0.6, b=0.4, gravity=9.81),
+                 get_system("cart-pole"), CartPole(mass_cart=2.0, mass_pole=0.5, length=0.8)):
         X = rng.uniform([-1.2, -1.2, -4, -4], [1.2, 1.2, 4, 4], size=(300, 4))
         U = rng.uniform(-20, 20, size=(300, 1))
         H = rng.uniform(0.0, 0.01, size=300)
@@ -29,11 +31,15 @@ def test_kernel_step_matches_numpy(monkeypatch):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
-def test_kernel_only_for_the_compass_gaits_own_f():
+def test_kernel_only_for_a_systems_own_f():
     class Other(CompassGait):
         def f(self, x, u):
             return super().f(x, u)
-    assert kernels.rk4_kernel(Other()) is None
+
+    class OtherCartPole(CartPole):
+        def f(self, x, u):
+            return super().f(x, u)
+    assert kernels.rk4_kernel(Other()) is None and kernels.rk4_kernel(OtherCartPole()) is None
     assert kernels.rk4_kernel(get_system("pendulum")) is None
 
 
@@ -52,3 +58,15 @@ def test_hybrid_rollouts_unchanged(monkeypatch):
     np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-10)
     for a, b in zip(fast.impact_times, slow.impact_times):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_cart_pole_rollouts_unchanged(monkeypatch):
+    cp = get_system("cart-pole")
+    rng = np.random.default_rng(2)
+    X0 = cp.sample_region.sample(rng, 30)
+    pol = lambda t, X: np.clip(-40.0 * X[:, 1:2] + 20 * np.sin(5 * t), -100, 100)     # noqa: E731
+    fast = simulation.simulate(cp, pol, X0, 2.0, 0.01)
+    _numpy_rk4(monkeypatch)
+    slow = simulation.simulate(cp, pol, X0, 2.0, 0.01)
+    np.testing.assert_array_equal(fast.fallen, slow.fallen)
+    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-10)
