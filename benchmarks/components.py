@@ -317,23 +317,25 @@ def bench_policy(nodes: int = 500) -> dict:
 
 # ---- tree builds -----------------------------------------------------------------------------
 def bench_trees() -> dict:
+    import json
     out = {}
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    for system in ("pendulum", "cart-pole"):
+    # the cart-pole also with its numpy RK4 (LQRTREE_NUMBA=0), right after: the kernels' share
+    for system, numba in (("pendulum", "1"), ("cart-pole", "1"), ("cart-pole", "0")):
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "lqrtree", "build", system, "--out", d, "--quiet"],
-                           check=True, env=env, cwd=root, stdout=subprocess.DEVNULL)
+                           check=True, env=dict(env, LQRTREE_NUMBA=numba), cwd=root, stdout=subprocess.DEVNULL)
             wall = time.perf_counter() - t0
-            import json
             with open(os.path.join(d, "report.json")) as fh:
                 rep = json.load(fh)
-        out[system] = {"wall_s": wall, "load": load(), "report": rep}
-        b = rep.get("build", rep)
-        print(f"tree build, `lqrtree build {system}` (defaults), wall {wall:.1f} s ({out[system]['load']}): "
-              f"{b.get('nodes', '?')} nodes, {b.get('samples', '?')} samples, "
-              f"time {b.get('time_breakdown_s', {})}")
+        key = system if numba == "1" else system + "_numpy_rk4"
+        out[key] = {"wall_s": wall, "load": load(), "report": rep}
+        tb = {k: round(v, 1) for k, v in rep.get("time_breakdown_s", {}).items()}
+        print(f"tree build, `lqrtree build {system}` (defaults{', LQRTREE_NUMBA=0' if numba == '0' else ''}), "
+              f"wall {wall:.1f} s ({out[key]['load']}): {rep.get('nodes', '?')} nodes, "
+              f"{rep.get('samples', '?')} samples, time {tb}")
     return out
 
 
