@@ -29,6 +29,7 @@ try:                                              # pragma: no cover - depends o
 except ImportError:                               # pragma: no cover
     numba = None
 
+
 def available() -> bool:
     return numba is not None
 
