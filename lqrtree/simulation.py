@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .integrate import rk4_step
+from .kernels import rk4_kernel
 from .systems.base import System
 
 
@@ -29,6 +30,9 @@ class Rollout:
 
 def _rk4(sys: System, x: np.ndarray, u: np.ndarray, h) -> np.ndarray:
     """One RK4 step per row with the input held (h: one length, or one per row)."""
+    kernel = rk4_kernel(sys) if np.ndim(x) == 2 and np.shape(u) == (len(x), sys.m) else None
+    if kernel is not None:            # compiled, the same arithmetic (lqrtree.kernels)
+        return kernel(x, u, h)
     h = np.asarray(h)[..., None] if np.ndim(h) else h
     return rk4_step(lambda xx, s: sys.f(xx, u), x, h)
 
