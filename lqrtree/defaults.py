@@ -12,7 +12,9 @@ from .verification import VerifierOptions
 #: planner settings a system's builds use unless told otherwise (BuildOptions fields), by system
 #: name, with the reason measured in docs/walker.md
 PLANNER_DEFAULTS: dict[str, dict] = {
-    "compass-gait": {},
+    # branches onto the gait end anywhere within the phase window of their lead's row: on the 40
+    # region states of evaluate --seed 0, 9 branches added instead of 7 in the same time
+    "compass-gait": {"goal_end": "phase"},
 }
 
 

@@ -281,40 +281,47 @@ def snapshot(tree: Tree):
 
 
 def advance(links: dict, row: int, lead: float, max_impacts: int = 1):
-    """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed
-    piece by piece, impacts crossed), stopping early rather than crossing a second impact."""
+    """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed —
+    one list of (first, last) row ranges per mode —, impacts crossed), stopping early rather than
+    crossing one impact more than ``max_impacts``.  A branch's end hands over to its parent's
+    row and the walk goes on there (stopping at a branch's end made every sample nearest to it
+    try that one point only, which was measured to fail in ~0.02 s nearly always)."""
     offs = links["offsets"]
     piece = int(np.searchsorted(offs, row, side="right") - 1)
-    path, impacts, left, r = [], 0, lead, row
+    path, impacts, left, r = [[]], 0, lead, row
     while True:
         end = offs[piece + 1] - 1
         t_end = links["t"][end]
         if links["t"][r] + left <= t_end:
             target = r + int(np.searchsorted(links["t"][r:end + 1], links["t"][r] + left))
             target = min(target, end)
-            path.append((r, target))
+            path[-1].append((r, target))
             return target, path, impacts
-        path.append((r, end))
-        if not links["impact"][piece] or impacts >= max_impacts:
-            # a branch's end (its parent's funnel slice) or a second impact: plan to here
-            return end, path, impacts
+        path[-1].append((r, end))
+        if links["impact"][piece]:
+            if impacts >= max_impacts:
+                return end, path, impacts
+            impacts += 1
+            path.append([])
         left -= t_end - links["t"][r]
-        impacts += 1
         nxt = int(links["next_piece"][piece])
         r = offs[nxt] + int(links["next_index"][piece])
         piece = nxt
 
 
 def tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
-    """An initial guess that walks: the tree's own motion along ``path`` (one segment per piece
-    passed), offset by the sample's deviation fading out over the first segment."""
+    """An initial guess that walks: the tree's own motion along ``path`` (one segment per mode,
+    its pieces joined where a branch hands over to its parent), offset by the sample's deviation
+    fading out over the first segment."""
     segs, t0 = [], 0.0
-    for i, (a, b) in enumerate(path):
-        idx = np.arange(a, b + 1)
+    for i, ranges in enumerate(path):
+        idx = np.concatenate([np.arange(a, b + 1)[(k > 0):] for k, (a, b) in enumerate(ranges)])
         if len(idx) < 2:
-            idx = np.array([a, a])
-        t = links["t"][idx] - links["t"][idx[0]] + t0
-        if t[-1] <= t[0]:
+            idx = np.array([idx[0], idx[0]])
+        # each range's clock continues from the previous one's end
+        dt = np.concatenate([np.diff(links["t"][np.arange(a, b + 1)]) for a, b in ranges])
+        t = t0 + np.concatenate([[0.0], np.cumsum(dt)])[:len(idx)]
+        if len(t) < len(idx) or t[-1] <= t[0]:
             t = t0 + np.linspace(0, 0.02, len(idx))
         X = links["x0"][idx].copy()
         if i == 0:
@@ -337,12 +344,10 @@ def _gait_curve(links: dict):
 
 def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop: StopCondition):
     """Collocation from ``x_s`` to the tree ahead of flat row ``j``: the first of ``opts.leads_s``
-    whose solve succeeds.  Returns (result or None, target row).  On the gait (``goal_end ==
-    "phase"``) the end is free within the phase window around each lead's target."""
-    on_gait = opts.goal_end == "phase" and j < links["offsets"][1]
-    if on_gait:
-        (a, b), curve = _gait_curve(links)
-        tg = links["t"][a:b]
+    whose solve succeeds.  Returns (result or None, target row).  A target on the gait
+    (``goal_end == "phase"``) frees the end within the phase window around it."""
+    a, b = int(links["offsets"][0]), int(links["offsets"][1])
+    curve = None
     tried, res, target = set(), None, -1
     for lead in opts.leads_s:
         target, path, impacts = advance(links, j, lead, max_impacts=opts.max_strikes)
@@ -350,11 +355,13 @@ def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop:
             continue                     # the tree ends before this lead, or outside its funnels
         tried.add(target)
         guess = tree_guess(sys, links, path, x_s)
-        if not on_gait:
+        if opts.goal_end != "phase" or not a <= target < b:
             res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
                             rng=rng, guess=guess, abort=stop)
         else:
-            w = opts.phase_window_s
+            if curve is None:
+                _, curve = _gait_curve(links)
+            tg, w = links["t"][a:b], opts.phase_window_s
             end = PhaseEnd(curve, max(tg[0], tg[target - a] - w), min(tg[-1], tg[target - a] + w),
                            float(tg[target - a]))
             res = collocate(sys, x_s, None, impacts=impacts, options=opts.collocation, rng=rng,

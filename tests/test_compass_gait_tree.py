@@ -341,3 +341,25 @@ def test_states_inside_a_rollout_funnel_walk_into_the_gait(walker, phase_branch)
     ok = goal_success(t, rollouts(t, np.array(X)))
     print("inside a rollout funnel: success", ok.mean(), "level", float(ext.rhos[0][0]))
     assert ok.mean() >= 0.9
+
+
+def test_a_lead_past_a_branchs_end_goes_on_along_its_parent(walker, small_tree):
+    from lqrtree import planner
+    tree, _ = small_tree
+    links = planner.snapshot(tree)[4]
+    fl = tree.flat()
+    # the last row of a branch's last piece (it hands over to its parent without a strike)
+    last = [i for i, p in enumerate(tree.pieces) if p.node > 0 and p.next_piece >= 0
+            and tree.pieces[p.next_piece].node != p.node]
+    assert last
+    i = last[0]
+    p = tree.pieces[i]
+    row = int(fl.offsets[i + 1]) - 1
+    target, path, impacts = planner.advance(links, row, 0.2, max_impacts=2)
+    parent_row = int(fl.offsets[p.next_piece]) + p.next_index
+    assert fl.piece[target] != i and target != row
+    assert path[0][0] == (row, row) and path[0][1][0] == parent_row
+    # the guess runs through the hand-over as one continuous segment per mode
+    guess = planner.tree_guess(walker, links, path, fl.x0[row])
+    assert len(guess.segments) == impacts + 1
+    assert np.all(np.diff(guess.segments[0].t) > 0)
