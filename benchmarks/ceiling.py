@@ -79,7 +79,7 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
         if target in tried or left <= 0:
             continue
         tried.add(target)
-        res = collocate(sys_, x, links["x0"][target], impacts=strikes, rng=rng,
+        res = collocate(sys_, x, links.x0[target], impacts=strikes, rng=rng,
                         options=replace(co, timeout_s=min(co.timeout_s, left)),
                         guess=tree_guess(sys_, links, path, x),
                         extra_constraints=None if backward else forward_strikes)
@@ -87,7 +87,7 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
         out.append({"lead": lead, "strikes": strikes, "target": int(target), "status": res.status,
                     "solve_s": round(res.wall_time_s, 2),
                     "forward": bool(all(sys_.guard_active(g.x[-1]) for g in segs[:-1])),
-                    "sols": tvlqr(sys_, res.trajectory, links["S"][target]) if res.success else None})
+                    "sols": tvlqr(sys_, res.trajectory, links.S[target]) if res.success else None})
     return out
 
 

@@ -211,7 +211,7 @@ def consistent_nominal(sys: System, sols: list[GridSolution], target: np.ndarray
 
 
 def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np.ndarray,
-           x_s: np.ndarray, seed, opts: BuildOptions, links: dict | None = None,
+           x_s: np.ndarray, seed, opts: BuildOptions, links: "TreeLinks | None" = None,
            stop: StopCondition = NEVER) -> Extension:
     """Try to connect sample ``x_s`` to the tree given by its rows (x0, S, rho) — a snapshot.
 
@@ -262,6 +262,25 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
     return Extension(True, Outcome.ADDED, [sols[0]], [r], int(rows[j]), tm)
 
 
+@dataclass(frozen=True)
+class TreeLinks:
+    """What a walker's extension follows along the tree: its flat rows (as :class:`FlatTree`) and,
+    per piece, where it hands over (``next_piece``, ``next_index``) and whether by a strike; the
+    tree itself for the rollout certificate (:mod:`lqrtree.funnels.rollout`)."""
+
+    tree: Tree
+    offsets: np.ndarray
+    t: np.ndarray
+    x0: np.ndarray
+    u0: np.ndarray
+    xd0: np.ndarray
+    S: np.ndarray
+    rho: np.ndarray
+    next_piece: np.ndarray
+    next_index: np.ndarray
+    impact: np.ndarray
+
+
 def snapshot(tree: Tree):
     """What an extension needs of the tree (:func:`extend`'s arguments after the system): the
     rows with a funnel (x0, S, rho, their flat row numbers) and, for walkers, the ``links`` that
@@ -272,44 +291,43 @@ def snapshot(tree: Tree):
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = {"tree": tree, "offsets": fl.offsets, "t": fl.t, "x0": fl.x0, "u0": fl.u0, "xd0": fl.xd0,
-             "S": fl.S, "rho": fl.rho,
-             "next_piece": np.array([p.next_piece for p in tree.pieces]),
-             "next_index": np.array([p.next_index for p in tree.pieces]),
-             "impact": np.array([p.impact for p in tree.pieces])}
+    links = TreeLinks(tree, fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho,
+                      np.array([p.next_piece for p in tree.pieces]),
+                      np.array([p.next_index for p in tree.pieces]),
+                      np.array([p.impact for p in tree.pieces]))
     return snap + (links,)
 
 
-def advance(links: dict, row: int, lead: float, max_impacts: int = 1):
+def advance(links: TreeLinks, row: int, lead: float, max_impacts: int = 1):
     """Follow the tree from flat row ``row`` for ``lead`` seconds: (target row, the rows passed —
     one list of (first, last) row ranges per mode —, impacts crossed), stopping early rather than
     crossing one impact more than ``max_impacts``.  A branch's end hands over to its parent's
     row and the walk goes on there (stopping at a branch's end made every sample nearest to it
     try that one point only, which was measured to fail in ~0.02 s nearly always)."""
-    offs = links["offsets"]
+    offs = links.offsets
     piece = int(np.searchsorted(offs, row, side="right") - 1)
     path, impacts, left, r = [[]], 0, lead, row
     while True:
         end = offs[piece + 1] - 1
-        t_end = links["t"][end]
-        if links["t"][r] + left <= t_end:
-            target = r + int(np.searchsorted(links["t"][r:end + 1], links["t"][r] + left))
+        t_end = links.t[end]
+        if links.t[r] + left <= t_end:
+            target = r + int(np.searchsorted(links.t[r:end + 1], links.t[r] + left))
             target = min(target, end)
             path[-1].append((r, target))
             return target, path, impacts
         path[-1].append((r, end))
-        if links["impact"][piece]:
+        if links.impact[piece]:
             if impacts >= max_impacts:
                 return end, path, impacts
             impacts += 1
             path.append([])
-        left -= t_end - links["t"][r]
-        nxt = int(links["next_piece"][piece])
-        r = offs[nxt] + int(links["next_index"][piece])
+        left -= t_end - links.t[r]
+        nxt = int(links.next_piece[piece])
+        r = offs[nxt] + int(links.next_index[piece])
         piece = nxt
 
 
-def tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
+def tree_guess(sys: System, links: TreeLinks, path, x_s: np.ndarray) -> Trajectory:
     """An initial guess that walks: the tree's own motion along ``path`` (one segment per mode,
     its pieces joined where a branch hands over to its parent), offset by the sample's deviation
     fading out over the first segment."""
@@ -319,25 +337,25 @@ def tree_guess(sys: System, links: dict, path, x_s: np.ndarray) -> Trajectory:
         if len(idx) < 2:
             idx = np.array([idx[0], idx[0]])
         # each range's clock continues from the previous one's end
-        dt = np.concatenate([np.diff(links["t"][np.arange(a, b + 1)]) for a, b in ranges])
+        dt = np.concatenate([np.diff(links.t[np.arange(a, b + 1)]) for a, b in ranges])
         t = t0 + np.concatenate([[0.0], np.cumsum(dt)])[:len(idx)]
         if len(t) < len(idx) or t[-1] <= t[0]:
             t = t0 + np.linspace(0, 0.02, len(idx))
-        X = links["x0"][idx].copy()
+        X = links.x0[idx].copy()
         if i == 0:
             X += (1 - (t - t[0]) / (t[-1] - t[0]))[:, None] * sys.wrap(x_s - X[0])[None]
-        U = links["u0"][idx]
+        U = links.u0[idx]
         segs.append(Segment(t, X, U, sys.f(X, U)))
         t0 = t[-1]
     return Trajectory(segs)
 
 
-def _gait_curve(links: dict):
+def _gait_curve(links: TreeLinks):
     """The gait (the goal's piece, flat rows offsets[0]..offsets[1]) as a C1 curve of its clock:
     cubic Hermite through the rows' states and velocities (the policy's own interpolant)."""
     from scipy.interpolate import CubicHermiteSpline
-    a, b = int(links["offsets"][0]), int(links["offsets"][1])
-    spline = CubicHermiteSpline(links["t"][a:b], links["x0"][a:b], links["xd0"][a:b], axis=0)
+    a, b = int(links.offsets[0]), int(links.offsets[1])
+    spline = CubicHermiteSpline(links.t[a:b], links.x0[a:b], links.xd0[a:b], axis=0)
     slope = spline.derivative()
     return (a, b), lambda tau: (spline(tau), slope(tau))
 
@@ -346,22 +364,22 @@ def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop:
     """Collocation from ``x_s`` to the tree ahead of flat row ``j``: the first of ``opts.leads_s``
     whose solve succeeds.  Returns (result or None, target row).  A target on the gait
     (``goal_end == "phase"``) frees the end within the phase window around it."""
-    a, b = int(links["offsets"][0]), int(links["offsets"][1])
+    a, b = int(links.offsets[0]), int(links.offsets[1])
     curve = None
     tried, res, target = set(), None, -1
     for lead in opts.leads_s:
         target, path, impacts = advance(links, j, lead, max_impacts=opts.max_strikes)
-        if target in tried or links["rho"][target] <= 0:
+        if target in tried or links.rho[target] <= 0:
             continue                     # the tree ends before this lead, or outside its funnels
         tried.add(target)
         guess = tree_guess(sys, links, path, x_s)
         if opts.goal_end != "phase" or not a <= target < b:
-            res = collocate(sys, x_s, links["x0"][target], impacts=impacts, options=opts.collocation,
+            res = collocate(sys, x_s, links.x0[target], impacts=impacts, options=opts.collocation,
                             rng=rng, guess=guess, abort=stop)
         else:
             if curve is None:
                 _, curve = _gait_curve(links)
-            tg, w = links["t"][a:b], opts.phase_window_s
+            tg, w = links.t[a:b], opts.phase_window_s
             end = PhaseEnd(curve, max(tg[0], tg[target - a] - w), min(tg[-1], tg[target - a] + w),
                            float(tg[target - a]))
             res = collocate(sys, x_s, None, impacts=impacts, options=opts.collocation, rng=rng,
@@ -369,7 +387,7 @@ def _plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop:
             if res.success:
                 # the tree links rows: snap the end to the gait's nearest row, solve once more
                 target = a + int(np.argmin(np.abs(tg - res.info["end_phase"])))
-                res = collocate(sys, x_s, links["x0"][target], impacts=impacts,
+                res = collocate(sys, x_s, links.x0[target], impacts=impacts,
                                 options=opts.collocation, rng=rng, guess=res.trajectory, abort=stop)
         if res.success or stop():
             break
@@ -397,19 +415,19 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     if not res.success:
         return Extension(False, Outcome.COLLOCATION, timings=tm, detail=str(res.status))
     t = time.perf_counter()
-    sols = tvlqr(sys, res.trajectory, links["S"][target], substeps=opts.substeps, jump=opts.jump)
+    sols = tvlqr(sys, res.trajectory, links.S[target], substeps=opts.substeps, jump=opts.jump)
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     vo = opts.verifier_options
     if _to_goal(sys, opts):
-        level, _ = goal_rollout_level(links["tree"], sols, target, rng)
+        level, _ = goal_rollout_level(links.tree, sols, target, rng)
         tm["verify"] = time.perf_counter() - t
         if not level > 0:
             return Extension(False, Outcome.EMPTY, timings=tm)
         return Extension(True, Outcome.ADDED, sols, [np.full(len(s.t), level) for s in sols], int(target), tm)
     try:
         rhos = [None] * len(sols)
-        rhos[-1] = verify_branch(sys, sols[-1], float(links["rho"][target]), opts, rng, stop)
+        rhos[-1] = verify_branch(sys, sols[-1], float(links.rho[target]), opts, rng, stop)
         for i in range(len(sols) - 2, -1, -1):
             if not rhos[i + 1][0] > vo.rho_floor:
                 break
