@@ -12,9 +12,10 @@ from .verification import VerifierOptions
 #: planner settings a system's builds use unless told otherwise (BuildOptions fields), by system
 #: name, with the reason measured in docs/walker.md
 PLANNER_DEFAULTS: dict[str, dict] = {
-    # branches onto the gait end anywhere within the phase window of their lead's row: on the 40
-    # region states of evaluate --seed 0, 9 branches added instead of 7 in the same time
-    "compass-gait": {"goal_end": "phase"},
+    # (free-phase ends, --goal-end phase, added 9 branches instead of 7 from the 40 region states
+    # of evaluate --seed 0 against the gait alone, but a 600 s tree with them evaluated 0.207
+    # against 0.221 with point ends: docs/walker.md; so the walker keeps the plain defaults)
+    "compass-gait": {},
 }
 
 
