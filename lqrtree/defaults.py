@@ -28,8 +28,7 @@ def build_options(system: System, verifier: str | None = None, **overrides) -> B
     overrides = {**PLANNER_DEFAULTS.get(system.name, {}),
                  **{k: v for k, v in overrides.items() if v is not None}}
     for k, v in overrides.items():
-        if v is not None:
-            if not hasattr(opts, k):
-                raise TypeError(f"unknown build option {k!r}")
-            setattr(opts, k, v)
+        if not hasattr(opts, k):
+            raise TypeError(f"unknown build option {k!r}")
+        setattr(opts, k, v)
     return opts

@@ -21,6 +21,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..funnel import boundary_points
+
 
 @dataclass
 class RolloutOptions:
@@ -56,18 +58,25 @@ def chain(tree, row: int):
     return sub, int(offs[new[p]] + idx)
 
 
-def boundary_states(sys, x0: np.ndarray, S: np.ndarray, level: float, dirs: np.ndarray) -> np.ndarray:
-    """x0 + sqrt(level) L^-T d for unit d (S = L L^T): on the boundary V = level."""
-    out = np.empty_like(x0)
-    for i in range(len(x0)):
-        L = np.linalg.cholesky(S[i])
-        out[i] = x0[i] + np.sqrt(level) * np.linalg.solve(L.T, dirs[i])
-    return out
+def _draw(rng: np.random.Generator, rows: np.ndarray, k: int, n: int):
+    """k random rows of the branch, each with a random unit direction."""
+    r = rows[rng.integers(len(rows), size=k)]
+    d = rng.standard_normal((k, n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return r, d
+
+
+def _on_boundary(S: np.ndarray, level: float, dirs: np.ndarray) -> np.ndarray:
+    """Row i's boundary point along direction i: funnel.boundary_points pairs every form with
+    every direction, so take its diagonal."""
+    k = np.arange(len(dirs))
+    return boundary_points(S, level, dirs)[k, k]
 
 
 def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
                        options: RolloutOptions | None = None) -> tuple[float, dict]:
-    """The branch's level (0: none, the nominal itself fails) and what the test saw.  ``tree``:
+    """The branch's level (0: none — the nominal itself fails, or no rung survives the
+    confirmation) and what the test saw.  ``tree``:
     the tree the branch hangs from (its snapshot), ``sols``: the branch's TVLQR pieces ending at
     flat row ``target``."""
     opt = options or RolloutOptions()
@@ -79,13 +88,11 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
     rows = np.arange(first, len(fl.t))
     levels = np.asarray(opt.levels, float)
     K, J = opt.samples, len(levels)
-    r = rows[rng.integers(len(rows), size=K)]
-    d = rng.standard_normal((K, sys.n))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r, d = _draw(rng, rows, K, sys.n)
     X = [fl.x0[first][None]]                      # the nominal itself first
     R = [np.array([first])]
     for lv in levels:
-        X.append(boundary_states(sys, fl.x0[r], fl.S[r], lv, d))
+        X.append(fl.x0[r] + _on_boundary(fl.S[r], lv, d))
         R.append(r)
     ok = _succeeds(sub, np.concatenate(X), np.concatenate(R))
     if not ok[0]:
@@ -98,11 +105,9 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
         if top == 0:
             break
         lv = float(levels[top - 1])
-        r = rows[rng.integers(len(rows), size=opt.confirm)]
-        d = rng.standard_normal((opt.confirm, sys.n))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        r, d = _draw(rng, rows, opt.confirm, sys.n)
         scale = np.where(np.arange(opt.confirm) < opt.confirm // 3, rng.uniform(0, 1, opt.confirm) ** (1 / sys.n), 1.0)
-        Xc = boundary_states(sys, fl.x0[r], fl.S[r], lv, d * scale[:, None])
+        Xc = fl.x0[r] + _on_boundary(fl.S[r], lv, d * scale[:, None])
         good = _succeeds(sub, Xc, r)
         failed += int((~good).sum())
         if good.all():
