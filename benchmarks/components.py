@@ -183,7 +183,8 @@ def bench_tvlqr(reps: int = 5) -> dict:
 def bench_hybrid(batch: int = 1024, drake_states: int = 8, reps: int = 2, steps: int = 5) -> dict:
     from pydrake.examples import CompassGait as DrakeCG
     from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+    from pydrake.systems.framework import DiagramBuilder
+    from lqrtree.interop import drake_controller
     from lqrtree.limit_cycle import cycle_tree, find_limit_cycle, periodic_tvlqr
     from lqrtree.policy import BatchPolicy
     from lqrtree.simulation import simulate
@@ -214,27 +215,18 @@ def bench_hybrid(batch: int = 1024, drake_states: int = 8, reps: int = 2, steps:
         ctrl.reset()
         log = {"ctrl_s": 0.0, "impacts": 0, "toe": None}
 
-        class Policy(LeafSystem):
-            def __init__(self):
-                super().__init__()
-                self.x_in = self.DeclareVectorInputPort("x", 4)
-                s = self.DeclareDiscreteState(1)
-                self.DeclarePeriodicDiscreteUpdateEvent(dt, 0.0, self.update)
-                self.DeclareStateOutputPort("u", s)
-
-            def update(self, context, dstate):
-                toe = cg_ctx.get_discrete_state(0).get_value()[0]
-                log["impacts"] += log["toe"] is not None and toe != log["toe"]
-                log["toe"] = toe
-                x = w.from_drake_state(self.x_in.Eval(context))
-                t0 = time.perf_counter()
-                u = ctrl(context.get_time(), x)
-                log["ctrl_s"] += time.perf_counter() - t0
-                dstate.get_mutable_vector().SetFromVector(u)
+        def control(t, x):
+            toe = cg_ctx.get_discrete_state(0).get_value()[0]
+            log["impacts"] += log["toe"] is not None and toe != log["toe"]
+            log["toe"] = toe
+            t0 = time.perf_counter()
+            u = ctrl(t, x)
+            log["ctrl_s"] += time.perf_counter() - t0
+            return u
 
         b = DiagramBuilder()
         cg = b.AddSystem(DrakeCG())
-        pol = b.AddSystem(Policy())
+        pol = b.AddSystem(drake_controller(control, 4, 1, dt, w.from_drake_state))
         b.Connect(cg.get_output_port(0), pol.get_input_port(0))
         b.Connect(pol.get_output_port(0), cg.get_input_port(0))
         diagram = b.Build()

@@ -119,29 +119,18 @@ def test_impact_time_is_located_to_1e9(walker):
 
 def test_controller_inside_drakes_simulator_recovers(walker, cycle, cycle_controller):
     """Drake's own CompassGait and its own impact handling; our controller sees only (t, x)."""
-    from pydrake.examples import CompassGait as DrakeCG, CompassGaitParams
+    from pydrake.examples import CompassGait as DrakeCG
     from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+    from pydrake.systems.framework import DiagramBuilder
+    from lqrtree.interop import drake_controller
 
     tree, sol, _ = cycle_controller
     ctrl = tree.controller()
     ctrl.reset()
 
-    class Policy(LeafSystem):
-        def __init__(self, dt):
-            super().__init__()
-            self.x_in = self.DeclareVectorInputPort("x", 4)
-            s = self.DeclareDiscreteState(1)
-            self.DeclarePeriodicDiscreteUpdateEvent(dt, 0.0, self.update)
-            self.DeclareStateOutputPort("u", s)
-
-        def update(self, context, dstate):
-            x = walker.from_drake_state(self.x_in.Eval(context))
-            dstate.get_mutable_vector().SetFromVector(ctrl(context.get_time(), x))
-
     b = DiagramBuilder()
     cg = b.AddSystem(DrakeCG())
-    pol = b.AddSystem(Policy(0.005))
+    pol = b.AddSystem(drake_controller(ctrl, 4, 1, 0.005, walker.from_drake_state))
     b.Connect(cg.get_output_port(0), pol.get_input_port(0))
     b.Connect(pol.get_output_port(0), cg.get_input_port(0))
     diagram = b.Build()
