@@ -266,9 +266,10 @@ def extend(sys: System, x0: np.ndarray, S: np.ndarray, rho: np.ndarray, rows: np
 class TreeLinks:
     """What a walker's extension follows along the tree: its flat rows (as :class:`FlatTree`) and,
     per piece, where it hands over (``next_piece``, ``next_index``) and whether by a strike; the
-    tree itself for the rollout certificate (:mod:`lqrtree.funnels.rollout`)."""
+    tree itself only for the rollout certificate (:mod:`lqrtree.funnels.rollout`), since every
+    extension's arguments are pickled to its worker."""
 
-    tree: Tree
+    tree: Tree | None
     offsets: np.ndarray
     t: np.ndarray
     x0: np.ndarray
@@ -281,17 +282,19 @@ class TreeLinks:
     impact: np.ndarray
 
 
-def snapshot(tree: Tree):
+def snapshot(tree: Tree, with_tree: bool = False):
     """What an extension needs of the tree (:func:`extend`'s arguments after the system): the
     rows with a funnel (x0, S, rho, their flat row numbers) and, for walkers, the ``links`` that
-    :func:`advance` and :func:`tree_guess` follow along the tree."""
+    :func:`advance` and :func:`tree_guess` follow along the tree (``with_tree``: and the tree,
+    which branches certified by rollouts to the goal are run under)."""
     fl = tree.flat()
     rows = np.nonzero(fl.rho > 0)[0]
     snap = (fl.x0[rows], fl.S[rows], fl.rho[rows], rows)
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = TreeLinks(tree, fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho,
+    links = TreeLinks(tree if with_tree else None,
+                      fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho,
                       np.array([p.next_piece for p in tree.pieces]),
                       np.array([p.next_index for p in tree.pieces]),
                       np.array([p.impact for p in tree.pieces]))
@@ -420,6 +423,8 @@ def _extend_hybrid(sys: System, x0, S, rho, rows, x_s, seed, opts: BuildOptions,
     t = time.perf_counter()
     vo = opts.verifier_options
     if _to_goal(sys, opts):
+        if links.tree is None:
+            raise ValueError("rollouts to the goal need the tree: snapshot(tree, with_tree=True)")
         level, _ = goal_rollout_level(links.tree, sols, target, rng)
         tm["verify"] = time.perf_counter() - t
         if not level > 0:
@@ -542,7 +547,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
             batch = run.draw()
             if not batch:
                 continue
-            snap = snapshot(run.tree)
+            snap = snapshot(run.tree, with_tree=_to_goal(sys, opts))
             links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
             results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
                                stop=stop)

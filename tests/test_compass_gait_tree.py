@@ -289,7 +289,7 @@ def phase_branch(walker, goal):
     certified by rollouts to the goal (lqrtree.funnels.rollout)."""
     from lqrtree import planner
     tree = goal.tree()
-    snap = planner.snapshot(tree)
+    snap = planner.snapshot(tree, with_tree=True)
     opts = build_options(walker, verifier="simulation", walker_rollouts="goal", goal_end="phase",
                          max_strikes=2, leads_s=(0.3, 0.6, 0.9))
     x_s = goal.funnel.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
