@@ -128,6 +128,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--inside", action="store_true",
                    help="draw the states inside the tree's funnels, not from the evaluation region "
                         "(measures the certificates' soundness on as many states as --samples)")
+    e.add_argument("--entry", choices=["nearest", "simulation"], default=None,
+                   help="how a state that no funnel holds picks the funnel to follow: the nearest (least "
+                        "V/rho) or the first of the nearest candidates whose rollout on the model "
+                        "enters the goal (docs/walker.md; default: the system's, simulation for "
+                        "the walker)")
     e.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -139,6 +144,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=_int("--seed"), default=0)
     s.add_argument("--plot", metavar="FILE", help="PNG of the trajectory over the funnels")
     s.add_argument("--animate", metavar="FILE", help="GIF animation of the motion")
+    s.add_argument("--entry", choices=["nearest", "simulation"], default=None,
+                   help="as evaluate's --entry")
     s.add_argument("--json", action="store_true", help="print the result as JSON")
 
     lc = sub.add_parser("limit-cycle", help="find a walker's limit cycle, its periodic Riccati and funnel")
@@ -255,10 +262,16 @@ def cmd_build(a) -> int:
     return 0
 
 
+def _entry(choice: str | None) -> bool | None:
+    """--entry: None (the system's default), or whether states in no funnel choose by simulation."""
+    return None if choice is None else choice == "simulation"
+
+
 def cmd_evaluate(a) -> int:
     from .evaluation import evaluate, json_safe
     tree = _load(a.dir)
-    res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet, inside=a.inside)
+    res = evaluate(tree, a.samples, a.seed, a.noise, progress=not a.quiet, inside=a.inside,
+                   entry=_entry(a.entry))
     if a.json:
         print(json.dumps(json_safe(res), allow_nan=False))
     else:
@@ -277,7 +290,7 @@ def cmd_simulate(a) -> int:
     if a.animate:
         _writable_file(a.animate, ".gif", "--animate")
     duration = a.duration or default_horizon(tree)
-    roll = rollouts(tree, x0[None], sigma=a.noise, seed=a.seed, duration=duration)
+    roll = rollouts(tree, x0[None], sigma=a.noise, seed=a.seed, duration=duration, entry=_entry(a.entry))
     ok = bool(goal_success(tree, roll, a.noise)[0])
     res = {"x0": x0.tolist(), "duration_s": duration, "success": ok, "success_test": success_test(tree, a.noise),
            "in_funnel_at_start": tree.contains(x0),

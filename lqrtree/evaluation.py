@@ -94,12 +94,19 @@ def goal_success(tree: Tree, roll, sigma: float = 0.0) -> np.ndarray:
 
 
 def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: float = 0.0,
-             seed: int = 0, duration: float | None = None, dt: float | None = None):
-    pol = BatchPolicy(tree, root_only=root_only)
+             seed: int = 0, duration: float | None = None, dt: float | None = None,
+             entry: bool | None = None):
+    pol = BatchPolicy(tree, root_only=root_only, entry=entry)
     pol.reset(len(X0))
     duration = default_horizon(tree) if duration is None else duration
     dt = tree.system.control_dt if dt is None else dt
     return simulate(tree.system, pol, X0, duration, dt, sigma=sigma, rng=np.random.default_rng([seed, 7]))
+
+
+def entry_rule(tree: Tree, entry: bool | None = None) -> str:
+    """How the policy picks the funnel of a state that no funnel holds (reported by evaluate)."""
+    on = BatchPolicy(tree, entry=entry).entry
+    return "by simulation (lqrtree.entry)" if on else "least V/rho"
 
 
 def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
@@ -132,8 +139,9 @@ def region_states(system, samples: int, seed: int) -> np.ndarray:
 
 
 def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int = 250,
-             progress: bool = False, inside: bool = False) -> dict:
-    """The report of SPEC §3 ``evaluate`` (``inside``: states drawn inside the funnels)."""
+             progress: bool = False, inside: bool = False, entry: bool | None = None) -> dict:
+    """The report of SPEC §3 ``evaluate`` (``inside``: states drawn inside the funnels;
+    ``entry``: as :meth:`Tree.controller`)."""
     t0 = time.perf_counter()
     sys = tree.system
     if inside:
@@ -148,7 +156,7 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
     bar = counter(2 * samples, "evaluate", disable=not progress)
     for a in range(0, samples, batch):
         sl = slice(a, a + batch)
-        ok[sl] = goal_success(tree, rollouts(tree, X0[sl], sigma=sigma, seed=seed + a), sigma)
+        ok[sl] = goal_success(tree, rollouts(tree, X0[sl], sigma=sigma, seed=seed + a, entry=entry), sigma)
         bar.update(len(X0[sl]))
         ok_root[sl] = goal_success(tree, rollouts(tree, X0[sl], root_only=True, sigma=sigma, seed=seed + a), sigma)
         bar.update(len(X0[sl]))
@@ -160,6 +168,7 @@ def evaluate(tree: Tree, samples: int, seed: int, sigma: float = 0.0, batch: int
         "seed": int(seed),
         "noise_sigma": float(sigma),
         "success_test": success_test(tree, sigma),
+        "entry": entry_rule(tree, entry),
         "success_fraction": float(ok.mean()) if samples else float("nan"),
         "in_funnel_fraction": float(held.mean()) if samples else float("nan"),
         "in_funnel_success_fraction": float(ok[held].mean()) if held.any() else float("nan"),

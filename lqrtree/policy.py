@@ -11,17 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-
-
-def hermite_rows(x0: np.ndarray, xd0: np.ndarray, i0, i1, a, h):
-    """Nominal state between grid rows by cubic Hermite interpolation (the rows' states and
-    velocities): linear interpolation errs by ~h^2 |x''| / 8, which a walker's thin funnels (S up
-    to 1e5) would read as leaving the funnel."""
-    a = np.asarray(a, float)[..., None]
-    h = np.asarray(h, float)[..., None]
-    h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
-    h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
-    return h00 * x0[i0] + h10 * h * xd0[i0] + h01 * x0[i1] + h11 * h * xd0[i1]
+from .entry import EntryOptions, choose
+from .trajectory import hermite_rows
 
 
 class BatchPolicy:
@@ -34,7 +25,7 @@ class BatchPolicy:
     relookup_period_s: float = 0.02
 
     def __init__(self, tree: "Tree", root_only: bool = False, relookup: bool = True,
-                 relookup_margin: float | None = None):
+                 relookup_margin: float | None = None, entry: bool | None = None):
         self.relookup = relookup
         if relookup_margin is not None:
             self.relookup_margin = relookup_margin
@@ -74,6 +65,13 @@ class BatchPolicy:
         #: (lqrtree.funnels.rollout): a loop that enters such a funnel stays on its chain, as
         #: the test rollouts did, instead of looking up again when it leaves the ellipsoids
         self.commit = tree.meta.get("branch_funnels") == "rollouts to the goal"
+        #: states that no funnel holds choose their funnel by rollouts on the model
+        #: (:mod:`lqrtree.entry`; the system's ``outside_fallback == "simulation"``); by default only
+        #: policies that re-look-up do (the verifiers' own test rollouts never do)
+        self.entry = (relookup and not root_only and self.sys.outside_fallback == "simulation"
+                      if entry is None else bool(entry))
+        self.entry_options = EntryOptions(**getattr(self.sys, "entry_defaults", {}))
+        self.goal_piece = np.array([p.node == 0 for p in tree.pieces])
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self._P = P
@@ -91,10 +89,12 @@ class BatchPolicy:
         self.last_lookup = np.full(batch, -np.inf)
         self.goal_tau = np.full(batch, np.nan)
         self.committed = np.zeros(batch, dtype=bool)
+        self.chosen = np.zeros(batch, dtype=bool)
 
     def select(self, keep: np.ndarray) -> None:
         """Keep only the closed loops ``keep`` (a mask or indices), in that order."""
-        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau", "committed"):
+        for name in ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau", "committed",
+                     "chosen"):
             setattr(self, name, getattr(self, name)[keep])
 
     def lookup(self, X: np.ndarray) -> np.ndarray:
@@ -187,11 +187,31 @@ class BatchPolicy:
         self.offset = self.fl.t[rows] - t
 
     def _enter(self, which: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
-        r = self.lookup(X[which])
-        self.piece[which] = self.fl.piece[r]
-        self.offset[which] = self.entry_clock(X[which], r) - t[which]
-        if self.commit:
-            self.committed[which] = self.holds(X[which], r)
+        idx = np.nonzero(which)[0]
+        r = np.empty(len(idx), dtype=int)
+        for tk in np.unique(t[idx]):
+            at = t[idx] == tk
+            r[at], self.committed[idx[at]], self.chosen[idx[at]] = self.enter_rows(
+                X[idx[at]], float(tk), self.chosen[idx[at]])
+        self.piece[idx] = self.fl.piece[r]
+        self.offset[idx] = self.entry_clock(X[idx], r) - t[idx]
+
+    def enter_rows(self, X: np.ndarray, t: float, chosen: np.ndarray):
+        """Rows for loops entering at time t, whether each stays on its chain from now on
+        (no re-look-up), and whether it entered by simulation.  ``chosen``: loops that entered
+        by simulation before (after an unexpected impact they look up plainly, as their test
+        rollout did, and stay committed)."""
+        r = self.lookup(X)
+        held = self.holds(X, r)
+        commit = (held & self.commit) | chosen
+        now = chosen.copy()
+        ask = ~held & ~chosen if self.entry else np.zeros(len(X), dtype=bool)
+        if ask.any():
+            rows, ok = choose(self, X[ask], t, self.entry_options)
+            r[ask] = rows
+            now[ask] = ok
+            commit[ask] = ok
+        return r, commit, now
 
     def holds(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Whether row r's funnel slice holds each state."""
@@ -346,8 +366,8 @@ class TreeController:
     per-call overhead dominates for a single state.
     """
 
-    def __init__(self, tree: "Tree", root_only: bool = False):
-        self._b = BatchPolicy(tree, root_only=root_only)
+    def __init__(self, tree: "Tree", root_only: bool = False, entry: bool | None = None):
+        self._b = BatchPolicy(tree, root_only=root_only, entry=entry)
         self._wrap = np.nonzero(tree.system.wrap_mask)[0]
         self._umin, self._umax = tree.system.u_min, tree.system.u_max
         self.reset()
@@ -361,13 +381,14 @@ class TreeController:
         self._last_lookup = -np.inf
         self._goal_tau, self._x_prev_goal = None, None
         self._committed = False
+        self._chosen = False
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
-        r = b.lookup(x[None])
+        r, commit, chosen = b.enter_rows(x[None], t, np.array([self._chosen]))
         self._p = int(b.fl.piece[r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
-        self._committed = bool(b.commit and b.holds(x[None], r)[0])
+        self._committed, self._chosen = bool(commit[0]), bool(chosen[0])
 
     def _grid(self, p: int, tau: float) -> tuple[int, int, float]:
         """Flat rows around clock ``tau`` on piece p and the weight between them (clamped to the

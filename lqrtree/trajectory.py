@@ -93,3 +93,14 @@ class Trajectory:
             q = np.einsum("ki,ij,kj->k", seg.u, R, seg.u)
             total += float(np.sum(0.5 * (q[1:] + q[:-1]) * np.diff(seg.t)))
         return total
+
+
+def hermite_rows(x0: np.ndarray, xd0: np.ndarray, i0, i1, a, h):
+    """Nominal state between grid rows by cubic Hermite interpolation (the rows' states and
+    velocities): linear interpolation errs by ~h^2 |x''| / 8, which a walker's thin funnels (S up
+    to 1e5) would read as leaving the funnel."""
+    a = np.asarray(a, float)[..., None]
+    h = np.asarray(h, float)[..., None]
+    h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
+    h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
+    return h00 * x0[i0] + h10 * h * xd0[i0] + h01 * x0[i1] + h11 * h * xd0[i1]

@@ -187,9 +187,12 @@ class Tree:
         v[fl.rho <= 0] = np.inf
         return int(np.argmin(v))
 
-    def controller(self, root_only: bool = False):
+    def controller(self, root_only: bool = False, entry: bool | None = None):
+        """The tree's policy ``ctrl(t, x)`` (``root_only``: the goal's controller alone;
+        ``entry``: states in no funnel choose theirs by simulation, :mod:`lqrtree.entry`; None:
+        the system's default, ``System.outside_fallback == "simulation"``)."""
         from .policy import TreeController
-        return TreeController(self, root_only=root_only)
+        return TreeController(self, root_only=root_only, entry=entry)
 
     def goal_trajectory(self):
         """(t_k, x_k, u_k): the fixed point (one sample) or the limit cycle over one period."""

@@ -363,3 +363,37 @@ def test_a_lead_past_a_branchs_end_goes_on_along_its_parent(walker, small_tree):
     guess = planner.tree_guess(walker, links, path, fl.x0[row])
     assert len(guess.segments) == impacts + 1
     assert np.all(np.diff(guess.segments[0].t) > 0)
+
+
+def test_states_in_no_funnel_enter_by_simulation_and_walk_as_their_test_rollout_did(small_tree, walker):
+    """Entry by simulation (lqrtree.entry): a state that no funnel holds follows the first nearest
+    candidate whose model rollout walked into the gait's basin; without noise the closed loop
+    repeats that rollout, so such states walk into the gait, and the rule recovers at least the
+    states that the nearest funnel recovers."""
+    tree, _ = small_tree
+    from lqrtree.entry import choose
+    from lqrtree.evaluation import goal_success, rollouts
+    X = walker.sample_states(walker.eval_region, np.random.default_rng(11), 120)
+    X = X[[not tree.contains(x) for x in X]][:60]
+    pol = BatchPolicy(tree)
+    assert pol.entry and not BatchPolicy(tree, relookup=False).entry
+    pol.reset(len(X))
+    rows, found = choose(pol, X, 0.0, pol.entry_options)
+    ok = goal_success(tree, rollouts(tree, X))
+    ok_nearest = goal_success(tree, rollouts(tree, X, entry=False))
+    assert found.sum() >= 3
+    assert ok[found].all()
+    assert ok.sum() >= ok_nearest.sum()
+    # the single-state controller makes the same choice and gives the same inputs
+    i = int(np.nonzero(found)[0][0])
+    ctrl, one = tree.controller(), BatchPolicy(tree)
+    ctrl.reset(); one.reset(1)
+    from lqrtree.simulation import _step_hybrid
+    xs = X[i].copy()
+    dt = walker.control_dt
+    for k in range(300):
+        u1 = ctrl(k * dt, xs)
+        u2 = one(k * dt, xs[None])[0]
+        assert np.allclose(u1, u2, atol=1e-9), k
+        xs = _step_hybrid(walker, xs[None], u1[None], dt)[0][0]
+    assert one.chosen[0] and one.committed[0]

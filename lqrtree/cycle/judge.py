@@ -7,6 +7,7 @@ import numpy as np
 
 from ..control import GridSolution
 from ..systems.base import System
+from .sets import in_cycle_set
 
 
 def cycle_tree(sys: System, sol: GridSolution, rho: np.ndarray, meta: dict | None = None,
@@ -43,60 +44,10 @@ def cycle_success(tree, roll, min_steps: int = 10, noisy: bool = False) -> np.nd
     """SPEC §3 success for a walker: at least ``min_steps`` heel strikes without a fall, (when
     ``min_steps`` >= 5) the last five steps gait-like (:func:`gait_like`), and, unless ``noisy``,
     the final state inside the limit cycle's invariant funnel (the core, ``tree.core``) at the time of
-    the cycle that best fits it (found by a fine scan of V, then Newton steps along the nominal's velocity: the funnel is thin enough
-    along the flow that a millisecond off reads as outside)."""
+    the cycle that best fits it (:func:`in_cycle_set`)."""
     walks = (roll.impacts >= min_steps) & ~roll.fallen
     if min_steps >= 5:
         walks &= gait_like(tree, roll)
     if noisy:
         return walks
-    tv = getattr(tree, "transverse", None)
-    if tv is not None:
-        # phase-indexed goal: inside its certified funnel at whatever phase the walker has
-        return walks & tv.core.contains(tree.system, roll.x[:, -1])
-    from ..policy import hermite_rows
-    goal = tree.pieces[0]
-    sol = goal.sol
-    core_S, core_c = tree.core if tree.core is not None else (sol.S, None)
-    G = len(sol.t)
-    h = sol.t[1] - sol.t[0]
-    T = sol.t[-1] - sol.t[0]
-
-    def nominal(tau):
-        """Nominal state, velocity, S and rho at cycle times tau in [0, 1.1 T] (extended past the
-        end along the end velocity: a late strike, tracked as the policy does)."""
-        g = np.clip(tau / h, 0, G - 1 - 1e-9)
-        i0 = g.astype(int)
-        a = g - i0
-        x0 = hermite_rows(sol.x0, sol.xd0, i0, i0 + 1, a, h)
-        late = np.maximum(tau - T, 0.0)
-        x0 = x0 + late[:, None] * sol.xd0[-1]
-        xd = (1 - a)[:, None] * sol.xd0[i0] + a[:, None] * sol.xd0[i0 + 1]
-        near = np.where(a < 0.5, i0, i0 + 1)
-        rho = (1 - a) * goal.rho[i0] + a * goal.rho[i0 + 1] if core_c is None else np.full(len(tau), core_c)
-        return x0, xd, core_S[near], rho
-
-    x_end = roll.x[:, -1]
-    wrap = tree.system.wrap
-    # a scan of V itself (the core's form is conditioned ~1e5: the Euclidean nearest time can sit
-    # where V is far above its least value), then Newton steps, keeping the smaller V
-    grid = np.linspace(0, 1.1 * T, 16 * G)
-    xg, _, Sg, rg = nominal(grid)
-    V = np.empty(len(x_end))
-    tau = np.empty(len(x_end))
-    for a in range(0, len(x_end), 64):
-        d = wrap(x_end[a:a + 64, None, :] - xg[None])
-        Vg = np.einsum("bgi,gij,bgj->bg", d, Sg, d) / rg[None]
-        best = np.argmin(Vg, axis=1)
-        tau[a:a + 64], V[a:a + 64] = grid[best], Vg[np.arange(len(best)), best]
-    t_n = tau.copy()
-    for _ in range(3):
-        x0, xd, S, rho = nominal(t_n)
-        d = wrap(x_end - x0)
-        t_n = np.clip(t_n + np.einsum("bi,bij,bj->b", xd, S, d) /
-                      np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12), 0, 1.1 * T)
-    x0, _, S, rho = nominal(t_n)
-    d = wrap(x_end - x0)
-    V = np.minimum(V, np.einsum("bi,bij,bj->b", d, S, d) / rho)
-    inside = V <= 1.0
-    return walks & inside
+    return walks & in_cycle_set(tree, roll.x[:, -1])

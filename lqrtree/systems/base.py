@@ -157,8 +157,11 @@ class System:
         raise NotImplementedError(f"{self.name} has no drawing")
 
     #: which funnel the policy follows from a state that no funnel holds: "nearest" (least V/rho
-    #: of all) or "goal" (least V/rho of the goal's own funnel, i.e. the goal controller)
+    #: of all), "goal" (least V/rho of the goal's own funnel, i.e. the goal controller) or
+    #: "simulation" (the first of the nearest candidates whose rollout on the model enters the goal,
+    #: :mod:`lqrtree.entry`, with ``entry_defaults`` as its EntryOptions; else the nearest)
     outside_fallback: str = "nearest"
+    entry_defaults: dict = {}
 
     #: documented planning defaults, read by :func:`lqrtree.defaults.build_options` (plain data:
     #: the model imports nothing of the planners)

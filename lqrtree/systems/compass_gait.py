@@ -123,12 +123,11 @@ class CompassGait(System):
                             "retries": 0, "fallback": False, "major_iterations": 200,
                             "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
     eval_horizon_s = 9.5
-    #: from states in no funnel, the funnel of least V/rho (any branch or the cycle).  Measured on
-    #: the 55-node tree of `benchmarks/acceptance.py --system compass-gait --time-limit 600`
-    #: (commit 43b241e), 300 evaluation states: seed 0, success 0.187 against 0.147 with the
-    #: gait's own controller ("goal"); seed 1, 0.163 against 0.130.  (Before the strike detection
-    #: and the hopping off the cycle were mended, a 28-node tree gave 0.034 against 0.084.)
-    outside_fallback = "nearest"
+    #: from states in no funnel, the first of the 64 nearest candidates whose rollout on the model
+    #: walks into the gait's basin, else the nearest (least V/rho); each was measured against the
+    #: one before it (docs/walker.md, "Entry by simulation": "nearest" beat the gait's own
+    #: controller, "goal", on two seeds, and "simulation" beats "nearest")
+    outside_fallback = "simulation"
     #: the gait's post-impact state with its velocities pushed (+0.34, +0.06) rad/s (`make demo`)
     demo_x0 = (0.1759, -0.1759, 0.6, 0.8)
 

@@ -1,0 +1,113 @@
+"""Entry by simulation: which funnel a state that no funnel holds should follow.
+
+A state outside every funnel has no certificate; the plain policy follows the funnel of least
+V/rho and hopes.  Here the policy rolls its K nearest candidates (least V/rho, one row per piece)
+out on the model, each under the tree's own controllers down its chain without re-look-ups, and
+follows the first candidate whose rollout enters the goal's funnel (the walker's gait basin, or a
+fixed point's funnel) without a fall; if none does, the nearest.  The loop then stays on that
+chain (no re-look-up), as its test rollout did, so that without noise it repeats it.
+
+What this buys is a per-state check by simulation on the model, not a funnel: ``tree.contains``
+and the in-funnel fraction are unchanged, and the choice is only as good as the model.  Why: the
+walker's certified funnels hold ~1 % of its region while the tree's controllers recover far more
+of it from states outside them (docs/walker.md, "Entry by simulation").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cycle.sets import in_cycle_set
+from .simulation import simulate
+
+
+@dataclass
+class EntryOptions:
+    """Settings of :func:`choose` (documented defaults)."""
+
+    #: candidate rows per state (the least V/rho of each piece, nearest first)
+    candidates: int = 64
+    #: the rollouts are checked for the goal's funnel this often [s]
+    check_s: float = 0.25
+    #: a candidate fails unless it is in the goal's funnel by its row's time to go plus this [s]
+    slack_s: float = 4.0
+    #: at most this many closed loops at once (memory: each chunk stores its states)
+    batch: int = 8192
+
+
+def candidates(policy, X: np.ndarray, k: int) -> np.ndarray:
+    """(B, k') rows of least V/rho per piece for each state, nearest first (k' = k, or the number
+    of pieces with a funnel where the tree has fewer)."""
+    fl = policy.fl
+    rows = np.nonzero(policy.allowed)[0]
+    piece = fl.piece[rows]
+    k = min(k, len(np.unique(piece)))
+    out = np.empty((len(X), k), dtype=int)
+    for i, x in enumerate(X):
+        d = policy.sys.wrap(x[None] - fl.x0[rows])
+        ratio = np.einsum("ki,kij,kj->k", d, fl.S[rows], d) / fl.rho[rows]
+        order = np.argsort(ratio, kind="stable")
+        _, first = np.unique(piece[order], return_index=True)
+        out[i] = rows[order[np.sort(first)][:k]]
+    return out
+
+
+def _in_goal(policy, t: float, X: np.ndarray) -> np.ndarray:
+    """Loops on a goal piece and inside its funnel: a walker's basin at the cycle's time that
+    fits the state best (a loop that walks into the gait a few ms off its clock is in the basin,
+    and each strike resets that clock), a fixed point's funnel at the loop's own clock."""
+    on = policy.goal_piece[policy.piece]
+    if not policy.tree.pieces[0].stationary:
+        out = np.zeros(len(X), dtype=bool)
+        if on.any():
+            out[on] = in_cycle_set(policy.tree, X[on], "basin")
+        return out
+    i0, i1, a, x0 = policy.nominal(t + policy.offset)
+    d = policy.sys.wrap(X - x0)
+    fl = policy.fl
+    rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
+    return on & (np.einsum("bi,bij,bj->b", d, fl.S[i0], d) <= rho)
+
+
+def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None):
+    """Rows for states X at time t (none held by a funnel) and whether each was checked by a
+    rollout into the goal.  ``policy``: the BatchPolicy asking; its rollouts run under a copy of
+    the same class with entry and re-look-ups off."""
+    opt = options or EntryOptions()
+    sys = policy.sys
+    fl = policy.fl
+    C = candidates(policy, X, opt.candidates)
+    rows = C[:, 0].copy()
+    found = np.zeros(len(X), dtype=bool)
+    per = max(1, opt.batch // max(C.shape[1], 1))
+    for a in range(0, len(X), per):
+        Xa, Ca = X[a:a + per], C[a:a + per]
+        k = Ca.shape[1]
+        owner = np.repeat(np.arange(len(Xa)), k)
+        rank = np.tile(np.arange(k), len(Xa))
+        r = Ca.reshape(-1)
+        x = np.repeat(Xa, k, axis=0)
+        inner = type(policy)(policy.tree, relookup=False, entry=False)
+        inner.reset(len(x))
+        inner.piece = fl.piece[r].copy()
+        inner.offset = inner.entry_clock(x, r) - t
+        limit = fl.tgo[r] + opt.slack_s
+        best = np.full(len(Xa), k)
+        live = np.arange(len(x))
+        now = t
+        while len(live):
+            roll = simulate(sys, inner, x, opt.check_s, sys.control_dt, t0=now)
+            now += opt.check_s
+            x = roll.x[:, -1]
+            done = _in_goal(inner, now, x) & ~roll.fallen
+            if done.any():
+                np.minimum.at(best, owner[live[done]], rank[live[done]])
+            settled = best[owner[live]] < k
+            keep = ~done & ~roll.fallen & ~settled & (now - t < limit[live])
+            live, x = live[keep], x[keep]
+            inner.select(keep)
+        ok = best < k
+        found[a:a + per] = ok
+        rows[a:a + per][ok] = Ca[ok, best[ok]]
+    return rows, found
