@@ -117,6 +117,9 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--walker-rollouts", choices=["parent", "goal"], default=None,
                    help="walkers, --verifier simulation: branch rollouts must reach the parent's "
                         "funnel slice, or walk into the gait (docs/walker.md)")
+    b.add_argument("--skip-recovered", action="store_true",
+                   help="also skip samples in no funnel that the tree's policy recovers by entry by "
+                        "simulation (they count as covered; docs/walker.md)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
@@ -228,7 +231,8 @@ def cmd_build(a) -> int:
     from .defaults import build_options
     opts = build_options(sys_, verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
                               time_limit_s=a.time_limit, goal_funnel=a.goal_funnel, goal_end=a.goal_end,
-                              max_strikes=a.max_strikes, walker_rollouts=a.walker_rollouts)
+                              max_strikes=a.max_strikes, walker_rollouts=a.walker_rollouts,
+                              skip_recovered=a.skip_recovered or None)
     every_s = _checkpoint_interval()
     executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")
     if a.address and executor != "ray":

@@ -52,6 +52,10 @@ class BuildOptions:
     substeps: int = 4
     #: False connects covered samples too (dense trees for benchmarks; not Alg. 2)
     skip_covered: bool = True
+    #: also skip samples that no funnel holds but that the tree's policy recovers by entry by
+    #: simulation (:mod:`lqrtree.entry`: a candidate's model rollout walks into the goal); they
+    #: count as covered (report: ``samples_recovered``), so collocation goes where the tree fails
+    skip_recovered: bool = False
     #: ``simulation`` verifier on fixed-point systems (walkers: per branch), as Reist & Tedrake
     #: (2010): a new branch's funnel starts large (``sim_rho_init``, ending in its parent's
     #: slice); a sample that a funnel holds is run under the whole tree's policy, counts as
@@ -461,6 +465,7 @@ class BuildReport:
     wall_time_s: float = 0.0
     time_breakdown_s: dict = field(default_factory=lambda: {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0, "other": 0.0})
     samples_inside: int = 0
+    samples_recovered: int = 0
     samples_failed: int = 0
     #: samples held by a funnel whose rollout under the tree missed the goal (simulation verifier)
     samples_falsified: int = 0
@@ -493,7 +498,7 @@ class BuildState:
 
 
 #: the report's counters of drawn samples (what a cut-short batch takes back)
-_COUNTS = ("samples", "samples_inside", "samples_failed", "samples_falsified")
+_COUNTS = ("samples", "samples_inside", "samples_failed", "samples_falsified", "samples_recovered")
 
 
 def _counts(rep: BuildReport) -> dict:
@@ -657,9 +662,23 @@ class _Run:
         self.queue.clear()
         self.queue.extend(pending)
 
-    def _covered(self) -> bool:
+    def _recovered(self, x_s: np.ndarray) -> bool:
+        """Whether entry by simulation finds a chain of the tree that walks x_s into the goal."""
+        from .entry import choose
+        from .policy import BatchPolicy
+        t = time.perf_counter()
+        pol = BatchPolicy(self.tree, entry=True)
+        pol.reset(1)
+        found = bool(choose(pol, x_s[None], 0.0, pol.entry_options)[1][0])
+        self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
+        return found
+
+    def _covered(self, recovered: bool = False) -> bool:
         """Count a covered sample; True once the run of them ends the build."""
-        self.rep.samples_inside += 1
+        if recovered:
+            self.rep.samples_recovered += 1
+        else:
+            self.rep.samples_inside += 1
         self.streak += 1
         return self.streak >= self.opts.max_iter
 
@@ -688,6 +707,10 @@ class _Run:
             rep.samples += 1
             if opts.skip_covered and self.tree.contains(x_s):
                 if self._covered():
+                    break
+                continue
+            if opts.skip_recovered and self._recovered(x_s):
+                if self._covered(recovered=True):
                     break
                 continue
             batch.append((x_s, [opts.seed, rep.samples]))
