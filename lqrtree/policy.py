@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 
 
 def hermite_rows(x0: np.ndarray, xd0: np.ndarray, i0, i1, a, h):
@@ -80,6 +81,8 @@ class BatchPolicy:
         #: a phase-indexed goal (tree.transverse): loops on the goal follow its transverse law,
         #: each with its own phase, and states in its basin are sent to it
         self.tv = getattr(tree, "transverse", None)
+        #: lookup_rows of one state compiled (lqrtree.kernels.lookup_kernel; None: numpy)
+        self._row_kernel = kernels.lookup_kernel(self.sys, fl, self.allowed, self.out_allowed, self.by_cost)
 
     # ---- state --------------------------------------------------------------------------
     def reset(self, batch: int = 1) -> None:
@@ -114,6 +117,8 @@ class BatchPolicy:
     def lookup_rows(self, X: np.ndarray) -> np.ndarray:
         """:meth:`lookup` among the flat rows' funnel slices only."""
         fl = self.fl
+        if len(X) == 1 and self._row_kernel is not None:
+            return np.array([self._row_kernel(X[0])])        # the same choice, compiled
         if len(X) == 1:
             # one state (the single-loop controller): the tree's box-prefiltered containment test
             # touches only the rows whose bounding boxes hold it
@@ -343,13 +348,25 @@ class TreeController:
 
     Same decisions as :class:`BatchPolicy` (whose look-up it uses on entry and after leaving a
     funnel), but the per-call path works on one piece's rows with scalar arithmetic, because numpy's
-    per-call overhead dominates for a single state.
+    per-call overhead dominates for a single state: compiled (lqrtree.kernels.control_kernel) where
+    numba runs, else in numpy (:meth:`_track`), the same arithmetic in the same order.  Impacts,
+    entries, look-ups and a transverse goal's law stay in Python around it.
     """
 
     def __init__(self, tree: "Tree", root_only: bool = False):
-        self._b = BatchPolicy(tree, root_only=root_only)
+        self._b = b = BatchPolicy(tree, root_only=root_only)
         self._wrap = np.nonzero(tree.system.wrap_mask)[0]
         self._umin, self._umax = tree.system.u_min, tree.system.u_max
+        self._shape, self._m = (tree.system.n,), tree.system.m
+        #: the compiled call (lqrtree.kernels.control_kernel; None: numpy), made and run once here
+        #: with the compiled look-up, so that no call of the loop pays their loading (or compiling)
+        self._step = kernels.control_kernel(
+            b.sys, b.fl, dict(offsets=b.fl.offsets[:-1], G=b.G, next_piece=b.next_piece,
+                              held=b.stationary | b.impact, stay=b.stay, t0=b.t0, tf=b.tf, h=b.h,
+                              next_t=b.next_t))
+        if self._step is not None:
+            self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, True, 1.0, False, 0.0, np.empty(len(self._umin)))
+            b.lookup_rows(b.fl.x0[:1].copy())
         self.reset()
 
     def reset(self) -> None:
@@ -361,10 +378,18 @@ class TreeController:
         self._last_lookup = -np.inf
         self._goal_tau, self._x_prev_goal = None, None
         self._committed = False
+        self._looked = None
+
+    def _lookup(self, x: np.ndarray) -> np.ndarray:
+        """BatchPolicy.lookup of x; the last answer again for the same state (a loop that enters
+        outside every funnel is looked up a second time by the same call, see :meth:`_relook`)."""
+        if self._looked is None or not np.array_equal(self._looked[0], x):
+            self._looked = (x.copy(), self._b.lookup(x[None]))
+        return self._looked[1]
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
-        r = b.lookup(x[None])
+        r = self._lookup(x)
         self._p = int(b.fl.piece[r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
         self._committed = bool(b.commit and b.holds(x[None], r)[0])
@@ -415,7 +440,7 @@ class TreeController:
         return i0, i1, a, d
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=float)
+        x = np.ascontiguousarray(x, dtype=float)
         t = float(t)
         b = self._b
         hold = 0.0
@@ -433,19 +458,33 @@ class TreeController:
             self._t_prev = t
         if self._p < 0:
             self._enter(t, x)
+        u = self._track(t, x, hold) if self._step is None else self._track_compiled(t, x, hold)
+        if b.tv is not None:
+            u = self._goal_law(x, u)
+        self._u_prev = u
+        return u
+
+    def _relook(self, t: float, x: np.ndarray) -> bool:
+        """Pushed out of the funnel being tracked: take another one if it holds the state (True)."""
         fl = self._b.fl
+        self._last_lookup = t
+        r = int(self._lookup(x)[0])
+        dn = self._b.sys.wrap(x - fl.x0[r])
+        if dn @ fl.S[r] @ dn <= fl.rho[r]:
+            self._p = int(fl.piece[r])
+            self._offset = float(fl.t[r]) - t
+            return True
+        return False
+
+    def _track(self, t: float, x: np.ndarray, hold: float) -> np.ndarray:
+        """The input from the piece being tracked (numpy): hand-overs, re-look-up, TVLQR."""
+        b, fl = self._b, self._b.fl
         i0, i1, a, d = self._rows(t, x)
         rho = fl.rho[i0] + a * (fl.rho[i1] - fl.rho[i0])
         if (b.relookup and not b.stay[self._p] and not self._committed
                 and d @ fl.S[i0] @ d > (1.0 + b.relookup_margin) * rho
                 and t - self._last_lookup >= b.relookup_period_s):
-            self._last_lookup = t
-            # pushed out of the funnel being tracked: take another one if it holds the state
-            r = int(self._b.lookup(x[None])[0])
-            dn = self._b.sys.wrap(x - fl.x0[r])
-            if dn @ fl.S[r] @ dn <= fl.rho[r]:
-                self._p = int(fl.piece[r])
-                self._offset = float(fl.t[r]) - t
+            if self._relook(t, x):
                 i0, i1, a, d = self._rows(t, x)
         K = fl.K[i0] + a * (fl.K[i1] - fl.K[i0])
         if b.hybrid and hold > 0:
@@ -454,10 +493,21 @@ class TreeController:
             u0 = fl.u0[j0] + w * (fl.u0[j1] - fl.u0[j0])
         else:
             u0 = fl.u0[i0] + a * (fl.u0[i1] - fl.u0[i0])
-        u = np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
-        if b.tv is not None:
-            u = self._goal_law(x, u)
-        self._u_prev = u
+        return np.minimum(np.maximum(u0 - K @ d, self._umin), self._umax)
+
+    def _track_compiled(self, t: float, x: np.ndarray, hold: float) -> np.ndarray:
+        """:meth:`_track` in one compiled call (two when the loop takes another funnel)."""
+        b = self._b
+        if x.shape != self._shape:
+            raise ValueError(f"expected a state of shape {self._shape}, got {x.shape}")
+        u = np.empty(self._m)
+        ff = hold > 0.0                          # hybrid systems only (hold is 0 otherwise)
+        lead = b.feedforward_lead * hold
+        check = b.relookup and not self._committed and t - self._last_lookup >= b.relookup_period_s
+        margin = float(b.relookup_margin)
+        self._p, self._offset, look = self._step(t, x, self._p, self._offset, check, margin, ff, lead, u)
+        if look and self._relook(t, x):
+            self._p, self._offset, _ = self._step(t, x, self._p, self._offset, False, margin, ff, lead, u)
         return u
 
     def _goal_law(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

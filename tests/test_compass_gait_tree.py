@@ -363,3 +363,31 @@ def test_a_lead_past_a_branchs_end_goes_on_along_its_parent(walker, small_tree):
     guess = planner.tree_guess(walker, links, path, fl.x0[row])
     assert len(guess.segments) == impacts + 1
     assert np.all(np.diff(guess.segments[0].t) > 0)
+
+
+def test_compiled_controller_gives_the_numpy_inputs_on_a_walker(small_tree, walker, monkeypatch):
+    # through heel strikes (re-synchronised clocks, the feed-forward lead) from the gait and from
+    # states in branch funnels: the compiled and the numpy calls agree
+    from lqrtree import kernels
+    from lqrtree.evaluation import funnel_states
+    from lqrtree.simulation import _step_hybrid
+    if not kernels.available():
+        pytest.skip("numba off (not installed or LQRTREE_NUMBA=0)")
+    tree, _ = small_tree
+    X = np.concatenate([tree.pieces[0].sol.x0[30:31] + [0.002, -0.001, 0.02, 0.01],
+                        funnel_states(tree, np.random.default_rng(4), 3)])
+    dt, strikes, pieces = walker.control_dt, 0, set()
+    for x in X:
+        fast = tree.controller()
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "numba", None)
+            slow = tree.controller()
+        assert fast._step is not None and slow._step is None
+        for k in range(900):
+            uf, us = fast(k * dt, x), slow(k * dt, x)
+            assert fast.piece == slow.piece, k
+            np.testing.assert_allclose(uf, us, rtol=0, atol=1e-12)
+            pieces.add(fast.piece)
+            x, hit = _step_hybrid(walker, x[None], uf[None], dt)[:2]
+            x, strikes = x[0], strikes + int(np.any(hit))
+    assert strikes >= 4 and len(pieces) >= 3

@@ -2,7 +2,9 @@
 from dataclasses import fields
 
 import numpy as np
+import pytest
 
+from lqrtree import kernels
 from lqrtree.evaluation import evaluate, goal_success, rollouts
 from lqrtree.funnel import ellipsoid_samples
 from lqrtree.planner import build
@@ -102,3 +104,75 @@ def test_same_seed_same_cart_pole_tree():
     b, rb = build(cp, build_options(cp, max_iter=3, max_samples=6, seed=4))
     assert a.n_nodes >= 2 and ra.samples == rb.samples
     _assert_same(a, b)
+
+
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba off (not installed or LQRTREE_NUMBA=0)")
+
+
+def _numpy_policy(monkeypatch, make):
+    """``make()`` with numba off (as LQRTREE_NUMBA=0): the policy's numpy paths."""
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "numba", None)
+        return make()
+
+
+@needs_numba
+def test_compiled_lookup_picks_the_numpy_rows(small_pendulum_tree, monkeypatch):
+    # many states inside funnels (drawn in random rows' ellipsoids, so often in several at once)
+    # and outside all of them: the compiled one-state look-up returns the numpy look-up's row
+    tree, _, _ = small_pendulum_tree
+    fl, rng = tree.flat(), np.random.default_rng(7)
+    rows = rng.choice(np.nonzero(fl.rho > 0)[0], 400)
+    inside = np.array([fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0] for r in rows])
+    X = np.concatenate([inside, tree.system.eval_region.sample(rng, 300),
+                        rng.uniform([-12, -30], [12, 30], (300, 2))])
+    held = np.array([len(tree.containing(x)) > 0 for x in X])
+    assert held.sum() > 400 and (~held).sum() > 150
+    by_cost = tree.copy()
+    by_cost.meta["lookup"] = "cost_to_go"
+    for tr, root_only in ((tree, False), (tree, True), (by_cost, False)):
+        fast = BatchPolicy(tr, root_only=root_only)
+        slow = _numpy_policy(monkeypatch, lambda: BatchPolicy(tr, root_only=root_only))
+        assert fast._row_kernel is not None and slow._row_kernel is None
+        got = np.array([fast.lookup_rows(x[None])[0] for x in X])
+        want = np.array([slow.lookup_rows(x[None])[0] for x in X])
+        np.testing.assert_array_equal(got, want)
+        if root_only:
+            assert np.all(fl.piece[got] == 0)
+        else:
+            assert len(np.unique(got)) > 50
+
+
+@needs_numba
+def test_compiled_controller_gives_the_numpy_inputs(small_pendulum_tree, monkeypatch):
+    # closed loops with pushes (so hand-overs, funnels left and looked up again): the compiled
+    # call and the numpy one give the same inputs and follow the same pieces all along
+    tree, _, _ = small_pendulum_tree
+    sys_, rng = tree.system, np.random.default_rng(11)
+    dt = sys_.control_dt
+    pieces, relooks = set(), 0
+    for x in sys_.eval_region.sample(rng, 5):
+        fast = tree.controller()
+        slow = _numpy_policy(monkeypatch, tree.controller)
+        assert fast._step is not None and slow._step is None
+        for k in range(2500):
+            if k % 400 == 399:
+                x = x + rng.normal(0, [0.4, 1.5])            # a push
+            t = k * dt
+            uf, us = fast(t, x), slow(t, x)
+            assert uf.shape == (sys_.m,) and fast.piece == slow.piece, k
+            np.testing.assert_allclose(uf, us, rtol=0, atol=1e-12)
+            relooks += fast._last_lookup == t
+            pieces.add(fast.piece)
+            x = x + dt * sys_.f(x, uf)
+    assert len(pieces) > 5 and relooks > 0
+    # an outside loop that samples seldom (0.25 s): several hand-overs within one call
+    for x in sys_.eval_region.sample(rng, 3):
+        fast = tree.controller()
+        slow = _numpy_policy(monkeypatch, tree.controller)
+        for k in range(40):
+            uf, us = fast(0.25 * k, x), slow(0.25 * k, x)
+            assert fast.piece == slow.piece, k
+            np.testing.assert_allclose(uf, us, rtol=0, atol=1e-12)
+            for _ in range(125):
+                x = x + dt * sys_.f(x, uf)

@@ -205,3 +205,26 @@ def test_transverse_goal_round_trips_and_drives_the_policy(transverse_tree, funn
                  * np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))
     ok = goal_success(back, rollouts(back, X0, duration=10 * fr.period + 0.5))
     assert ok.all()
+
+
+def test_compiled_controller_gives_the_numpy_inputs_on_a_transverse_goal(transverse_tree, funnel, monkeypatch):
+    # the goal's transverse law on top of the compiled call, through strikes: as with numpy
+    from lqrtree import kernels
+    from lqrtree.simulation import _step_hybrid
+    if not kernels.available():
+        pytest.skip("numba off (not installed or LQRTREE_NUMBA=0)")
+    sys_, fr = get_system("compass-gait"), funnel.frame
+    fast = transverse_tree.controller()
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "numba", None)
+        slow = transverse_tree.controller()
+    assert fast._step is not None and slow._step is None
+    x = fr.lift(fr.t[[20]], 0.4 * np.sqrt(transverse_tree.transverse.rho[[20]])[:, None] * np.array([[0.6, 0.0, 0.8]]))[0]
+    strikes = 0
+    for k in range(1800):
+        uf, us = fast(k * sys_.control_dt, x), slow(k * sys_.control_dt, x)
+        assert fast.piece == slow.piece, k
+        np.testing.assert_allclose(uf, us, rtol=0, atol=1e-12)
+        x, hit = _step_hybrid(sys_, x[None], uf[None], sys_.control_dt)[:2]
+        x, strikes = x[0], strikes + int(np.any(hit))
+    assert strikes >= 2
