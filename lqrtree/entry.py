@@ -1,10 +1,11 @@
 """Entry by simulation: which funnel a state that no funnel holds should follow.
 
 A state outside every funnel has no certificate; the plain policy follows the funnel of least
-V/rho and hopes.  Here the policy rolls its K nearest candidates (least V/rho, one row per piece)
-out on the model, each under the tree's own controllers down its chain without re-look-ups, and
-follows the first candidate whose rollout enters the goal's funnel (the walker's gait basin, or a
-fixed point's funnel) without a fall; if none does, the nearest.  The loop then stays on that
+V/rho and hopes.  Here the policy rolls its candidates out on the model: its K nearest pieces,
+each entered at its row of least V/rho and a little earlier and later, each run under the tree's
+own controllers down its chain without re-look-ups.  It follows the first candidate whose rollout
+enters the goal's funnel (the walker's gait basin, or a fixed point's funnel) without a fall; if
+none does, the nearest.  The loop then stays on that
 chain (no re-look-up), as its test rollout did, so that without noise it repeats it.
 
 What this buys is a per-state check by simulation on the model, not a funnel: ``tree.contains``
@@ -26,8 +27,11 @@ from .simulation import simulate
 class EntryOptions:
     """Settings of :func:`choose` (documented defaults)."""
 
-    #: candidate rows per state (the least V/rho of each piece, nearest first)
+    #: candidate pieces per state (the least V/rho row of each piece, nearest first)
     candidates: int = 64
+    #: each candidate is also tried entered this much earlier or later along its piece [s]
+    #: (the row of least V/rho is not always the entry time that works)
+    shifts_s: tuple = (-0.15, 0.15)
     #: the rollouts are checked for the goal's funnel this often [s]
     check_s: float = 0.25
     #: a candidate fails unless it is in the goal's funnel by its row's time to go plus this [s]
@@ -36,9 +40,10 @@ class EntryOptions:
     batch: int = 8192
 
 
-def candidates(policy, X: np.ndarray, k: int) -> np.ndarray:
-    """(B, k') rows of least V/rho per piece for each state, nearest first (k' = k, or the number
-    of pieces with a funnel where the tree has fewer)."""
+def candidates(policy, X: np.ndarray, k: int, shifts_s=()) -> np.ndarray:
+    """(B, k' (1 + len(shifts_s))) rows for each state: the row of least V/rho of each of its k'
+    nearest pieces (k' = k, or the number of pieces with a funnel where the tree has fewer), each
+    followed by the rows ``shifts_s`` seconds along its piece (clamped to the piece)."""
     fl = policy.fl
     rows = np.nonzero(policy.allowed)[0]
     piece = fl.piece[rows]
@@ -50,7 +55,12 @@ def candidates(policy, X: np.ndarray, k: int) -> np.ndarray:
         order = np.argsort(ratio, kind="stable")
         _, first = np.unique(piece[order], return_index=True)
         out[i] = rows[order[np.sort(first)][:k]]
-    return out
+    if not len(shifts_s):
+        return out
+    p = fl.piece[out]
+    lo, hi = fl.offsets[p], fl.offsets[p + 1] - 1
+    moved = [np.clip(out + np.round(s / policy.h[p]).astype(int), lo, hi) for s in shifts_s]
+    return np.stack([out] + moved, axis=2).reshape(len(X), -1)
 
 
 def _in_goal(policy, t: float, X: np.ndarray) -> np.ndarray:
@@ -77,7 +87,7 @@ def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None)
     opt = options or EntryOptions()
     sys = policy.sys
     fl = policy.fl
-    C = candidates(policy, X, opt.candidates)
+    C = candidates(policy, X, opt.candidates, opt.shifts_s)
     rows = C[:, 0].copy()
     found = np.zeros(len(X), dtype=bool)
     per = max(1, opt.batch // max(C.shape[1], 1))
