@@ -1,5 +1,7 @@
 """Compiled (numba) kernels of the rollouts' innermost loop: one RK4 step of the compass gait or
-the cart-pole.
+the cart-pole; and the Hermite-Simpson defects of a collocation segment with their Jacobian
+(``trajopt._segment_defects``: any system, its f and A, B evaluated by numpy, the arithmetic
+around them here, ~25 small numpy operations per evaluation otherwise).
 
 ``simulation._rk4`` is the call under every rollout: the closed loop's step and, for a walker,
 each trial of the strike search and the rest of a step after an impact.  With numpy each of its
@@ -114,3 +116,146 @@ def rk4_kernel(sys):
         return _rk4(kind, p, x, np.ascontiguousarray(u, dtype=float), H)
 
     return step
+
+
+@_jit()
+def hermite_simpson_midpoints(X, U, F, h):
+    """Midpoints of a collocation segment: x_c, u_c (N-1, .) from the knots' X, U and F = f(X, U)."""
+    N, n = X.shape
+    m = U.shape[1]
+    xc, uc = np.empty((N - 1, n)), np.empty((N - 1, m))
+    for k in range(N - 1):
+        for i in range(n):
+            xc[k, i] = 0.5 * (X[k, i] + X[k + 1, i]) + (h / 8) * (F[k, i] - F[k + 1, i])
+        for i in range(m):
+            uc[k, i] = 0.5 * (U[k, i] + U[k + 1, i])
+    return xc, uc
+
+
+@_jit()
+def hermite_simpson_defects(X, F, A, B, Fc, Ac, Bc, h, T, d, J):
+    """trajopt._segment_defects' defects d (N-1, n) and Jacobian blocks J (N-1, n, 2n + 2m + 1),
+    written in place, in its arithmetic (see there for the formulas)."""
+    N, n = X.shape
+    m = B.shape[2]
+    c = 1.0 / (12 * (N - 1))
+    for k in range(N - 1):
+        for i in range(n):
+            dx = X[k, i] - X[k + 1, i]
+            d[k, i] = dx / h + (F[k, i] + F[k + 1, i] + 4.0 * Fc[k, i]) / 6
+            t = 0.0
+            for j in range(n):
+                t += Ac[k, i, j] * (F[k, j] - F[k + 1, j])
+            J[k, i, 2 * n + 2 * m] = t * c - dx / (h * T)
+            for j in range(n):
+                s0, s1 = 0.0, 0.0
+                for l in range(n):
+                    s0 += Ac[k, i, l] * A[k, l, j]
+                    s1 += Ac[k, i, l] * A[k + 1, l, j]
+                e = 1.0 / h if i == j else 0.0
+                J[k, i, j] = s0 * (h / 12) + A[k, i, j] / 6 + e + Ac[k, i, j] / 3
+                J[k, i, n + j] = -s1 * (h / 12) + A[k + 1, i, j] / 6 - e + Ac[k, i, j] / 3
+            for j in range(m):
+                s0, s1 = 0.0, 0.0
+                for l in range(n):
+                    s0 += Ac[k, i, l] * B[k, l, j]
+                    s1 += Ac[k, i, l] * B[k + 1, l, j]
+                J[k, i, 2 * n + j] = s0 * (h / 12) + B[k, i, j] / 6 + Bc[k, i, j] / 3
+                J[k, i, 2 * n + m + j] = -s1 * (h / 12) + B[k + 1, i, j] / 6 + Bc[k, i, j] / 3
+
+
+@_jit()
+def _riccati_rhs(P, A, BRB, Q):
+    """dS/dt = -(Q - S B R^-1 B' S + S A + A' S), with BRB = B R^-1 B'."""
+    SA = P @ A
+    return -(Q - P @ BRB @ P + SA + SA.T)
+
+
+@_jit()
+def riccati_sweep(A, BRB, Q, S, k, h, inner, stiff):
+    """tvlqr_segment's backward sweep: S[k] from S[k+1] for k = k, k-1, ..., 0 by ``inner`` RK4 steps
+    of h / inner per grid step, A and BRB = B R^-1 B' given at the 2 * inner + 1 points of each grid
+    step (each inner step's ends and middle; grid row k is point 2 * inner * k).  Stops before the
+    first grid step whose inner step passes ``stiff`` (h / inner * 2 |A - BRB S|_2 at its later
+    end, RK4's real-axis stability) and returns its index, the caller cutting it finer; -1 when
+    done.  Plain numpy where numba is missing."""
+    F = 2 * inner
+    hs = h / inner
+    while k >= 0:
+        P = S[k + 1].copy()
+        j = (k + 1) * F
+        if hs * 2.0 * np.linalg.norm(A[j] - BRB[j] @ P, 2) > stiff:
+            return k
+        for i in range(inner):
+            j0 = j - 2 * i
+            k1 = _riccati_rhs(P, A[j0], BRB[j0], Q)
+            k2 = _riccati_rhs(P - 0.5 * hs * k1, A[j0 - 1], BRB[j0 - 1], Q)
+            k3 = _riccati_rhs(P - 0.5 * hs * k2, A[j0 - 1], BRB[j0 - 1], Q)
+            k4 = _riccati_rhs(P - hs * k3, A[j0 - 2], BRB[j0 - 2], Q)
+            P = P - hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            P = 0.5 * (P + P.T)
+        S[k] = P
+        k -= 1
+    return -1
+
+
+@_jit()
+def fixed_point_policy(t, X, piece, offset, hand_over, t0, tf, G, h, offsets, next_piece, next_t,
+                       hands_over, x0, xd0, S, rho, K, u0, wrap, u_min, u_max, limit, outside):
+    """policy.BatchPolicy.__call__ of a tree without impacts, loop by loop in its arithmetic: hand
+    over at the end of a piece (if ``hand_over``; up to 8 times; ``hands_over``: per piece, not
+    stationary), the nominal by
+    cubic Hermite interpolation between the piece's grid rows (extended along the end velocity
+    beyond its ends), d = wrap(x - x0), u = clip(u0 - K d) with u0, K linear between the rows.
+    ``piece`` and ``offset`` are updated in place; ``outside[b]``: d'S d > limit * rho there.
+    Returns u (B, m)."""
+    B, n = X.shape
+    m = u0.shape[1]
+    u = np.empty((B, m))
+    d = np.empty(n)
+    two_pi = 2 * np.pi
+    for b in range(B):
+        for _ in range(8 if hand_over else 0):
+            p = piece[b]
+            tau = t[b] + offset[b]
+            if not (hands_over[p] and tau > tf[p]):
+                break
+            offset[b] = next_t[p] + (tau - tf[p]) - t[b]
+            piece[b] = next_piece[p]
+        p = piece[b]
+        tau = t[b] + offset[b]
+        g = (tau - t0[p]) / h[p]
+        g0 = min(max(int(np.floor(g)), 0), max(G[p] - 2, 0))
+        a = min(max(g - g0, 0.0), 1.0)
+        if G[p] <= 1:
+            a = 0.0
+        i0 = offsets[p] + g0
+        i1 = min(i0 + 1, offsets[p + 1] - 1)
+        beyond = tau - min(max(tau, t0[p]), tf[p])
+        end = i1 if beyond > 0 else i0
+        hp = h[p]
+        h00, h10 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a
+        h01, h11 = -2 * a**3 + 3 * a**2, a**3 - a**2
+        for i in range(n):
+            xi = (h00 * x0[i0, i] + h10 * hp * xd0[i0, i] + h01 * x0[i1, i] + h11 * hp * xd0[i1, i]
+                  + beyond * xd0[end, i])
+            di = X[b, i] - xi
+            if wrap[i]:
+                di -= two_pi * np.floor((di + np.pi) / two_pi)
+            d[i] = di
+        V = 0.0
+        for i in range(n):
+            for j in range(n):
+                V += d[i] * S[i0, i, j] * d[j]
+        outside[b] = V > limit * ((1 - a) * rho[i0] + a * rho[i1])
+        for i in range(m):
+            Kd = 0.0
+            for j in range(n):
+                Kd += ((1 - a) * K[i0, i, j] + a * K[i1, i, j]) * d[j]
+            ui = (1 - a) * u0[i0, i] + a * u0[i1, i] - Kd
+            if ui < u_min[i]:                   # (np.clip's: NaN stays NaN)
+                ui = u_min[i]
+            elif ui > u_max[i]:
+                ui = u_max[i]
+            u[b, i] = ui
+    return u

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
+from .systems.base import System
 
 
 def hermite_rows(x0: np.ndarray, xd0: np.ndarray, i0, i1, a, h):
@@ -80,6 +82,19 @@ class BatchPolicy:
         #: a phase-indexed goal (tree.transverse): loops on the goal follow its transverse law,
         #: each with its own phase, and states in its basin are sent to it
         self.tv = getattr(tree, "transverse", None)
+        # trees without impacts, on a system with the base wrap and saturation: a call is one
+        # compiled loop over the closed loops (kernels.fixed_point_policy; the numpy below took
+        # ~60 % of a cart-pole build, in the rollouts that test the tree on its samples)
+        self._fixed_point = None
+        if (kernels.available() and not self.hybrid and self.tv is None
+                and type(self.sys).wrap is System.wrap and type(self.sys).saturate is System.saturate):
+            c = np.ascontiguousarray
+            self._fixed_point = (
+                c(self.t0), c(self.tf), c(self.G, dtype=np.int64), c(self.h), c(fl.offsets, dtype=np.int64),
+                c(self.next_piece, dtype=np.int64), c(self.next_t), c(~(self.stationary | self.impact)),
+                c(fl.x0, dtype=float), c(fl.xd0, dtype=float), c(fl.S, dtype=float), c(fl.rho, dtype=float),
+                c(fl.K, dtype=float), c(fl.u0, dtype=float), c(self.sys.wrap_mask, dtype=bool),
+                c(self.sys.u_min, dtype=float), c(self.sys.u_max, dtype=float))
 
     # ---- state --------------------------------------------------------------------------
     def reset(self, batch: int = 1) -> None:
@@ -246,9 +261,47 @@ class BatchPolicy:
         return i0, i1, a, x0
 
     # ---- control ------------------------------------------------------------------------
+    def _compiled_call(self, t, X: np.ndarray, piece, offset, hand_over: bool = True,
+                       limit: float = np.inf):
+        """kernels.fixed_point_policy on these loops (all of them, or the ones re-entered)."""
+        outside = np.empty(len(X), dtype=bool)
+        u = kernels.fixed_point_policy(t, X, piece, offset, hand_over, *self._fixed_point, limit, outside)
+        return u, outside
+
+    def _call_fixed_point(self, t, X: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of a tree without impacts, by the compiled loop."""
+        new = self.piece < 0
+        if new.any():
+            self._enter(new, t, X)
+        u, outside = self._compiled_call(t, X, self.piece, self.offset, limit=1.0 + self.relookup_margin)
+        idx = self._reenter(outside, t, X)
+        if len(idx):
+            u[idx] = self._compiled_call(t[idx], np.ascontiguousarray(X[idx]), self.piece[idx],
+                                         self.offset[idx], hand_over=False)[0]
+        return u
+
+    def _reenter(self, outside: np.ndarray, t, X: np.ndarray) -> np.ndarray:
+        """The loops outside their funnel (V > (1 + margin) rho) that look again and switch to
+        another funnel that holds them (their piece and clock set): their indices."""
+        # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
+        # the whole tree; doing it at every sample made walker evaluations ten times slower)
+        outside = outside & (t - self.last_lookup >= self.relookup_period_s) & ~self.stay[self.piece] & ~self.committed
+        if not (self.relookup and outside.any()):
+            return np.zeros(0, dtype=int)
+        self.last_lookup[outside] = t[outside]
+        # left the current funnel (noise, a push): switch if another funnel holds the state
+        r = self.lookup(X[outside])
+        holds = self.holds(X[outside], r)
+        idx = np.nonzero(outside)[0][holds]
+        self.piece[idx] = self.fl.piece[r[holds]]
+        self.offset[idx] = self.fl.t[r[holds]] - t[idx]
+        return idx
+
     def __call__(self, t, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, float))
         t = np.broadcast_to(np.asarray(t, float), (len(X),)).copy()
+        if self._fixed_point is not None:
+            return self._call_fixed_point(t, np.ascontiguousarray(X))
         new = self.piece < 0
         if self.hybrid and not new.all():
             # an impact seen in the state stream: the expected one starts the next piece at its
@@ -285,22 +338,11 @@ class BatchPolicy:
         S = fl.S[i0]
         rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
-        # a loop outside every funnel looks again only every relookup_period_s (a look-up scans
-        # the whole tree; doing it at every sample made walker evaluations ten times slower)
-        outside &= (t - self.last_lookup >= self.relookup_period_s) & ~self.stay[self.piece] & ~self.committed
-        if self.relookup and outside.any():
-            self.last_lookup[outside] = t[outside]
-            # left the current funnel (noise, a push): switch if another funnel holds the state
-            r = self.lookup(X[outside])
-            holds = self.holds(X[outside], r)
-            idx = np.nonzero(outside)[0][holds]
-            if len(idx):
-                self.piece[idx] = fl.piece[r[holds]]
-                self.offset[idx] = fl.t[r[holds]] - t[idx]
-                tau = t + self.offset
-                i0, i1, a, x0 = self.nominal(tau)
-                a2 = a[:, None]
-                d = self.sys.wrap(X - x0)
+        if len(self._reenter(outside, t, X)):
+            tau = t + self.offset
+            i0, i1, a, x0 = self.nominal(tau)
+            a2 = a[:, None]
+            d = self.sys.wrap(X - x0)
         K = (1 - a2[..., None]) * fl.K[i0] + a2[..., None] * fl.K[i1]
         if self.hybrid:
             # the input is held until the next sample: feed forward the nominal input of the

@@ -3,8 +3,10 @@
 One transcription serves every case: a trajectory is a sequence of segments (modes) joined by
 impacts (guard(x) = 0 and x+ = reset(x-)); a periodic orbit adds x_start = reset(x_end).  The
 defects of all segments are one vectorised constraint with an exact Jacobian assembled from the
-system's analytic A, B, so the solver (SNOPT, IPOPT as fall-back) sees true gradients and Python
-runs once per evaluation, not once per knot.
+system's analytic A, B (floats, packed into AutoDiff once) on a declared sparsity pattern, so the
+solver (SNOPT, IPOPT as fall-back) sees true gradients and the Jacobian's true structure, and
+Python runs once per evaluation, not once per knot; the cost is a symbolic expression that Drake
+evaluates itself.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import numpy as np
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
 
+from . import kernels
 from .systems.base import System
 from .trajectory import Segment, Trajectory
 
@@ -34,10 +37,19 @@ class CollocationOptions:
     solver: str = "snopt"              #: "snopt" or "ipopt"
     #: after the first solver's tries fail (or it is missing, or raised), try the other once
     fallback: bool = True
+    #: IPOPT's iteration limit (its successes in pendulum trees took under 100; its failures ran
+    #: up to the limit, 3000 before, 8 s each)
+    ipopt_iterations: int = 200
     #: further tries from another initial guess after a local infeasibility
     retries: int = 1
     major_iterations: int = 300
+    #: SNOPT's "Hessian updates": above 75 variables SNOPT keeps a limited-memory Hessian of 10
+    #: updates by default; with 40 the 41-knot swing-up took 102 evaluations instead of 293
+    #: (benchmarks/components.py); for smaller problems (full-memory Hessian) it resets it
+    hessian_updates: int = 40
     tolerance: float = 1e-6
+    #: SNOPT's major optimality tolerance (relative)
+    optimality_tolerance: float = 1e-4
     #: random initial inputs are drawn in this fraction of the input range (1: the paper's guess;
     #: for strong actuators full-range noise makes the first iterate so infeasible that the
     #: solver gives up, so such systems document a smaller scale)
@@ -103,7 +115,12 @@ class _Layout:
         self.size = off
 
     def unpack(self, z: np.ndarray):
-        return [(z[xi], z[ui], z[ti]) for xi, ui, ti in zip(self.x_idx, self.u_idx, self.T_idx)]
+        """Each segment's (X, U, T): views of z (each block is contiguous)."""
+        out = []
+        for xi, ui, ti, N in zip(self.x_idx, self.u_idx, self.T_idx, self.knots):
+            x0, u0 = xi[0, 0], ui[0, 0]
+            out.append((z[x0:x0 + N * self.n].reshape(N, self.n), z[u0:u0 + N * self.m].reshape(N, self.m), z[ti]))
+        return out
 
 
 def autodiff_constraint(fun):
@@ -111,42 +128,99 @@ def autodiff_constraint(fun):
 
     def wrapped(z):
         if z.dtype == object:
-            zv = ExtractValue(z).ravel()
-            val, jac = fun(zv)
-            return InitializeAutoDiff(val, jac @ ExtractGradient(z)).ravel()
+            val, jac = fun(ExtractValue(z).ravel())
+            dz = ExtractGradient(z)
+            # the solvers hand the binding's variables in with an identity gradient: skip the
+            # product then (at 41 knots it was a 80 x 124 x 124 matmul per evaluation)
+            if dz.shape != (len(z), len(z)) or not _is_identity(dz):
+                jac = jac @ dz
+            return InitializeAutoDiff(val, jac).ravel()
         return fun(z)[0]
 
     return wrapped
 
 
+def _is_identity(a: np.ndarray) -> bool:
+    return bool(np.all(a.ravel()[::len(a) + 1] == 1.0)) and np.count_nonzero(a) == len(a)
+
+
 def _segment_defects(sys: System, X, U, T):
-    """Hermite-Simpson defects of one segment and their Jacobian blocks."""
+    """Hermite-Simpson defects of one segment per unit time, (N-1, n), and their Jacobian blocks
+    (N-1, n, 2n + 2m + 1): columns x_k, x_k+1, u_k, u_k+1, T (the order of ``_defect_pattern``).
+
+    With h = T / (N-1), the midpoint x_c = (x_k + x_k+1)/2 + h/8 (f_k - f_k+1) and
+    d = (x_k - x_k+1) / h + (f_k + 4 f_c + f_k+1) / 6:  d d/dx_k = I/h + A_k/6 + A_c/3 + h/12 A_c A_k,
+    d d/du_k = B_k/6 + B_c/3 + h/12 A_c B_k; for k+1 the signs of I/h and of the h/12 terms flip;
+    d d/dT = A_c (f_k - f_k+1) / (12 (N-1)) - (x_k - x_k+1) / (h T).  The arithmetic around the
+    system's f and jacobians is compiled (lqrtree.kernels) where numba is available."""
+    if not kernels.available():
+        return _segment_defects_numpy(sys, X, U, T)
     N, n = X.shape
     m = U.shape[1]
     h = T / (N - 1)
     F = sys.f(X, U)
     A, B = sys.jacobians(X, U)
-    xc = 0.5 * (X[:-1] + X[1:]) + h / 8 * (F[:-1] - F[1:])
+    xc, uc = kernels.hermite_simpson_midpoints(X, U, F, h)
+    Fc = sys.f(xc, uc)
+    Ac, Bc = sys.jacobians(xc, uc)
+    d, J = np.empty((N - 1, n)), np.empty((N - 1, n, 2 * n + 2 * m + 1))
+    kernels.hermite_simpson_defects(X, F, A, B, Fc, Ac, Bc, h, T, d, J)
+    return d, J
+
+
+def _segment_defects_numpy(sys: System, X, U, T):
+    """``_segment_defects`` in numpy (where numba is missing)."""
+    N, n = X.shape
+    m = U.shape[1]
+    h = T / (N - 1)
+    F = sys.f(X, U)
+    A, B = sys.jacobians(X, U)
+    dF = F[:-1] - F[1:]
+    xc = 0.5 * (X[:-1] + X[1:]) + (h / 8) * dF
     uc = 0.5 * (U[:-1] + U[1:])
     Fc = sys.f(xc, uc)
     Ac, Bc = sys.jacobians(xc, uc)
-    d = X[:-1] - X[1:] + h / 6 * (F[:-1] + 4 * Fc + F[1:])
-    I = np.eye(n)
-    dxc_dx0 = 0.5 * I + h / 8 * A[:-1]
-    dxc_dx1 = 0.5 * I - h / 8 * A[1:]
-    dfc_dx0 = Ac @ dxc_dx0
-    dfc_dx1 = Ac @ dxc_dx1
-    dfc_du0 = Ac @ (h / 8 * B[:-1]) + 0.5 * Bc
-    dfc_du1 = Ac @ (-h / 8 * B[1:]) + 0.5 * Bc
-    J = {
-        "x0": I + h / 6 * (A[:-1] + 4 * dfc_dx0),
-        "x1": -I + h / 6 * (4 * dfc_dx1 + A[1:]),
-        "u0": h / 6 * (B[:-1] + 4 * dfc_du0),
-        "u1": h / 6 * (4 * dfc_du1 + B[1:]),
-    }
-    dd_dh = (F[:-1] + 4 * Fc + F[1:]) / 6 + h / 6 * 4 * np.einsum("kij,kj->ki", Ac, (F[:-1] - F[1:]) / 8)
-    J["T"] = dd_dh / (N - 1)
-    return d, J, F
+    dX = X[:-1] - X[1:]
+    d = dX / h + (F[:-1] + F[1:] + 4.0 * Fc) / 6
+    D = np.concatenate([A[:-1], A[1:], B[:-1], B[1:]], axis=2)       # (N-1, n, 2n + 2m)
+    sign, eye = _block_constants(n, m)
+    J = np.empty((N - 1, n, 2 * n + 2 * m + 1))
+    Jd = J[..., :-1]
+    np.matmul(Ac, D, out=Jd)
+    Jd *= (h / 12) * sign
+    Jd += D / 6 + eye / h
+    Jd[..., :n] += Ac / 3
+    Jd[..., n:2 * n] += Ac / 3
+    Jd[..., 2 * n:2 * n + m] += Bc / 3
+    Jd[..., 2 * n + m:] += Bc / 3
+    J[..., -1] = np.matmul(Ac, dF[..., None])[..., 0] / (12 * (N - 1)) - dX / (h * T)
+    return d, J
+
+
+_BLOCKS: dict = {}
+
+
+def _block_constants(n: int, m: int):
+    """The sign of the h/12 terms per column block (+ for knot k, - for k+1) and [I, -I, 0, 0]."""
+    if (n, m) not in _BLOCKS:
+        sign = np.concatenate([np.ones(n), -np.ones(n), np.ones(m), -np.ones(m)])
+        eye = np.hstack([np.eye(n), -np.eye(n), np.zeros((n, 2 * m))])
+        _BLOCKS[n, m] = (sign, eye)
+    return _BLOCKS[n, m]
+
+
+def _defect_pattern(lay: _Layout):
+    """Rows and columns of the defects' Jacobian entries, in the order of the blocks of
+    ``_segment_defects`` segment after segment."""
+    n = lay.n
+    rows, cols, r = [], [], 0
+    for xi, ui, ti, N in zip(lay.x_idx, lay.u_idx, lay.T_idx, lay.knots):
+        c = np.concatenate([xi[:-1], xi[1:], ui[:-1], ui[1:], np.full((N - 1, 1), ti)], axis=1)  # (N-1, w)
+        rr = r + np.arange((N - 1) * n).reshape(N - 1, n)
+        rows.append(np.broadcast_to(rr[:, :, None], (N - 1, n, c.shape[1])).ravel())
+        cols.append(np.broadcast_to(c[:, None, :], (N - 1, n, c.shape[1])).ravel())
+        r += (N - 1) * n
+    return np.concatenate(rows), np.concatenate(cols)
 
 
 def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None, *,
@@ -180,31 +254,33 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     def ended():
         return "stopped" if abort is not None and abort() else f"timed out after {opt.timeout_s:g} s"
 
-    # ---- dynamics defects of all segments (one constraint, exact Jacobian) -------------------
-    rows_per_seg = [(N - 1) * n for N in lay.knots]
-    n_def = sum(rows_per_seg)
+    # ---- dynamics defects of all segments (one constraint, exact sparse Jacobian) ----------
+    # SNOPT is told the Jacobian's pattern (each interval's n rows depend on its two knots and
+    # the segment's duration): without it SNOPT factorised the dense (N-1)n x size matrix.  The
+    # defects are per unit time (as DirectCollocation's): divided by h, from the paper's guess
+    # the swing-up succeeded for 10 of 10 seeds at 21 and 41 knots, against 7 and 8 of 10
+    # (benchmarks/components.py), and the feasibility tolerance holds the states tighter.
+    rows, cols = _defect_pattern(lay)
+    n_def = sum((N - 1) * n for N in lay.knots)
+
+    flat = rows * size + cols
+    jac = np.zeros((n_def, size))          # entries off the pattern stay zero: one buffer
 
     def defects(zv):
         check_time()
         val = np.empty(n_def)
-        jac = np.zeros((n_def, size))
+        blocks = []
         r = 0
-        for s, (X, U, T) in enumerate(lay.unpack(zv)):
-            d, J, _ = _segment_defects(sys, X, U, T)
-            N = X.shape[0]
-            rows = r + np.arange((N - 1) * n).reshape(N - 1, n)
-            val[rows] = d
-            xi, ui = lay.x_idx[s], lay.u_idx[s]
-            ri = rows[:, :, None]
-            jac[ri, xi[:-1][:, None, :]] = J["x0"]
-            jac[ri, xi[1:][:, None, :]] = J["x1"]
-            jac[ri, ui[:-1][:, None, :]] = J["u0"]
-            jac[ri, ui[1:][:, None, :]] = J["u1"]
-            jac[rows, lay.T_idx[s]] = J["T"]
-            r += (N - 1) * n
+        for X, U, T in lay.unpack(zv):
+            d, Jb = _segment_defects(sys, X, U, T)
+            val[r:r + d.size] = d.ravel()
+            blocks.append(Jb.ravel())
+            r += d.size
+        jac.flat[flat] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
         return val, jac
 
-    prog.AddConstraint(autodiff_constraint(defects), np.zeros(n_def), np.zeros(n_def), z)
+    b = prog.AddConstraint(autodiff_constraint(defects), np.zeros(n_def), np.zeros(n_def), z)
+    b.evaluator().SetGradientSparsityPattern(list(zip(rows.tolist(), cols.tolist())))
 
     # ---- impacts: guard(x-) = 0 and x+ = reset(x-) -------------------------------------------
     def impact_constraint(src_idx, dst_idx):
@@ -270,22 +346,17 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         extra_constraints(prog, z, lay)
 
     # ---- cost: integral u'Ru dt (trapezoid) + time weight * duration ---------------------------
+    # a symbolic expression of the inputs and durations, which Drake evaluates and differentiates
+    # itself (a Python cost cost ~70 us of AutoDiff packing per evaluation)
     R = np.asarray(sys.R, dtype=float)
-
-    def cost(zv):
-        val = 0.0
-        grad = np.zeros(size)
-        for s, (X, U, T) in enumerate(lay.unpack(zv)):
-            N = X.shape[0]
-            w = np.full(N, 1.0); w[0] = w[-1] = 0.5
-            h = T / (N - 1)
-            q = np.einsum("ki,ij,kj->k", U, R, U)
-            val += h * np.dot(w, q) + opt.time_weight * T
-            grad[lay.u_idx[s]] = h * w[:, None] * 2 * (U @ R)
-            grad[lay.T_idx[s]] = np.dot(w, q) / (N - 1) + opt.time_weight
-        return np.array([val]), grad[None, :]
-
-    prog.AddCost(lambda zz: autodiff_constraint(cost)(zz)[0], z)
+    total = 0.0
+    for ui, ti, N in zip(lay.u_idx, lay.T_idx, lay.knots):
+        U, T = z[ui], z[ti]
+        w = np.full(N, 1.0); w[0] = w[-1] = 0.5
+        q = sum(w[k] * R[i, j] * U[k, i] * U[k, j]
+                for k in range(N) for i in range(m) for j in range(m) if R[i, j] != 0.0)
+        total = total + T * (q / (N - 1)) + opt.time_weight * T
+    prog.AddCost(total)
 
     # ---- initial guess: straight line in state, random inputs (the paper's) ------------------
     guess_seed = int(rng.integers(2**32))
@@ -347,9 +418,10 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
         if name == "snopt":
             so.SetOption(solver.solver_id(), "Major iterations limit", opt.major_iterations)
             so.SetOption(solver.solver_id(), "Major feasibility tolerance", opt.tolerance)
-            so.SetOption(solver.solver_id(), "Major optimality tolerance", 1e-4)
+            so.SetOption(solver.solver_id(), "Major optimality tolerance", opt.optimality_tolerance)
+            so.SetOption(solver.solver_id(), "Hessian updates", opt.hessian_updates)
         else:
-            so.SetOption(solver.solver_id(), "max_iter", 10 * opt.major_iterations)
+            so.SetOption(solver.solver_id(), "max_iter", opt.ipopt_iterations)
             so.SetOption(solver.solver_id(), "max_wall_time", float(remaining))
             so.SetOption(solver.solver_id(), "tol", opt.tolerance)
             so.SetOption(solver.solver_id(), "print_level", 0)

@@ -70,3 +70,17 @@ def test_cart_pole_rollouts_unchanged(monkeypatch):
     slow = simulation.simulate(cp, pol, X0, 2.0, 0.01)
     np.testing.assert_array_equal(fast.fallen, slow.fallen)
     np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-10)
+
+
+def test_compiled_fixed_point_policy_is_the_numpy_one(small_pendulum_tree, monkeypatch):
+    # closed loops from states in and out of the funnels (hand-overs, re-entries, saturation,
+    # states in no funnel): the compiled call gives the numpy call's inputs and clocks
+    from lqrtree.evaluation import rollouts
+    tree = small_pendulum_tree[0]
+    X0 = tree.system.sample_states(tree.system.sample_region, np.random.default_rng(4), 60)
+    fast = rollouts(tree, X0, duration=3.0)
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "available", lambda: False)
+        slow = rollouts(tree, X0, duration=3.0)
+    np.testing.assert_allclose(fast.u, slow.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-9)

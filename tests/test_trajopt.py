@@ -65,3 +65,45 @@ def test_an_end_at_a_free_phase_lies_on_its_curve_inside_the_window(pendulum):
     fixed = collocate(pendulum, np.array([2.5, 1.0]), curve(tau)[0], rng=np.random.default_rng(0),
                       guess=res.trajectory)
     assert fixed.success and fixed.cost >= res.cost - 1e-4
+
+
+def _defects_and_jacobian(sys_, lay, z):
+    from lqrtree.trajopt import _defect_pattern, _segment_defects
+    rows, cols = _defect_pattern(lay)
+    parts = [_segment_defects(sys_, X, U, T) for X, U, T in lay.unpack(z)]
+    jac = np.zeros((sum(p[0].size for p in parts), lay.size))
+    jac[rows, cols] = np.concatenate([p[1].ravel() for p in parts])
+    return np.concatenate([p[0].ravel() for p in parts]), jac
+
+
+def test_defect_jacobian_matches_finite_differences_on_its_declared_pattern():
+    # every entry SNOPT is given (the declared pattern) against central differences, for each
+    # system and two segments: entries off the pattern are zero by construction
+    from lqrtree.systems import get_system
+    from lqrtree.trajopt import _Layout
+    for name in ("pendulum", "cart-pole", "compass-gait"):
+        sys_ = get_system(name)
+        lay = _Layout(sys_.n, sys_.m, [6, 4])
+        z = np.random.default_rng(1).normal(scale=0.3, size=lay.size)
+        z[lay.T_idx] = [0.8, 0.5]
+        d, jac = _defects_and_jacobian(sys_, lay, z)
+        fd = np.empty_like(jac)
+        for j in range(lay.size):
+            e = np.zeros(lay.size)
+            e[j] = 1e-6
+            fd[:, j] = (_defects_and_jacobian(sys_, lay, z + e)[0] - _defects_and_jacobian(sys_, lay, z - e)[0]) / 2e-6
+        np.testing.assert_allclose(jac, fd, atol=1e-7 * np.abs(fd).max())
+
+
+def test_compiled_defects_are_the_numpy_ones():
+    from lqrtree import kernels
+    from lqrtree.systems import get_system
+    from lqrtree.trajopt import _segment_defects, _segment_defects_numpy
+    if not kernels.available():
+        return
+    rng = np.random.default_rng(3)
+    for name in ("pendulum", "cart-pole", "compass-gait"):
+        sys_ = get_system(name)
+        X, U = rng.normal(size=(9, sys_.n)), rng.normal(size=(9, sys_.m))
+        for a, b in zip(_segment_defects(sys_, X, U, 0.7), _segment_defects_numpy(sys_, X, U, 0.7)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

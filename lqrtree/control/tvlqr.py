@@ -1,8 +1,9 @@
 """LQR at a fixed point and TVLQR along (hybrid) nominal trajectories.
 
 The time-varying solution is kept on a uniform grid per segment (each knot interval cut into
-``substeps`` RK4 steps), which is what the funnels, the tree and the controller index into: the
-look-up of a gain is then an integer division, not a search.
+``substeps`` rows, each grid step integrated by ``inner`` RK4 steps), which is what the funnels,
+the tree and the controller index into: the look-up of a gain is then an integer division, not a
+search.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
+from .. import kernels
 from ..integrate import rk4_step
 from ..systems.base import System
 from ..trajectory import Segment, Trajectory
@@ -48,6 +50,10 @@ def _riccati_rhs(S, A, B, Q, Rinv):
 #: h * (stiffness estimate) above which a Riccati grid step is cut into inner steps (RK4's real-axis
 #: stability limit is 2.79)
 _RK4_STIFF = 2.0
+#: RK4 steps per grid step: with 2 (the grid of 4 rows per knot interval unchanged) S(0) of the
+#: pendulum's 21-knot swing-up agrees with pydrake's FiniteHorizonLinearQuadraticRegulator at
+#: accuracy 1e-10 to 1.5e-6, with 1 to 2.7e-5 (benchmarks/components.py)
+INNER_STEPS = 2
 
 
 def _riccati_inner(sys: System, seg: Segment, S1: np.ndarray, t0: float, t1: float, steps: int,
@@ -69,41 +75,47 @@ def _riccati_inner(sys: System, seg: Segment, S1: np.ndarray, t0: float, t1: flo
 
 
 def tvlqr_segment(sys: System, seg: Segment, S_final: np.ndarray, Q=None, R=None,
-                  substeps: int = 4) -> GridSolution:
-    """Backward Riccati on one segment from ``S(t_f) = S_final`` (classical RK4, uniform grid)."""
-    Q = sys.Q if Q is None else Q
+                  substeps: int = 4, inner: int = INNER_STEPS) -> GridSolution:
+    """Backward Riccati on one segment from ``S(t_f) = S_final``: the solution on the uniform
+    grid of ``substeps`` rows per knot interval, each grid step integrated by ``inner`` classical
+    RK4 steps (lqrtree.kernels.riccati_sweep)."""
+    Q = np.asarray(sys.Q if Q is None else Q, dtype=float)
     R = sys.R if R is None else R
     Rinv = np.linalg.inv(R)
     N = len(seg.t)
     G = (N - 1) * substeps + 1
     t = np.linspace(seg.t0, seg.tf, G)
     h = t[1] - t[0]
-    tm = 0.5 * (t[:-1] + t[1:])
-    x_all, u_all = seg(np.concatenate([t, tm]))
+    # A, B on the grid and at the inner steps' ends and middles between its rows
+    F = 2 * inner
+    tt = np.empty((G - 1) * F + 1)
+    tt[::F] = t
+    for j in range(1, F):
+        tt[j::F] = t[:-1] + (j / F) * h
+    x_all, u_all = seg(tt)
     A_all, B_all = sys.jacobians(x_all, u_all)
-    A, Am = A_all[:G], A_all[G:]
-    B, Bm = B_all[:G], B_all[G:]
+    BRB = np.ascontiguousarray(B_all @ Rinv @ np.swapaxes(B_all, -1, -2))
+    A_all = np.ascontiguousarray(A_all)
     S = np.empty((G, sys.n, sys.n))
     S[-1] = S_final
-    for k in range(G - 2, -1, -1):
-        Sk = S[k + 1]
+    k = G - 2
+    while k >= 0:
         # the Riccati equation linearised in S is a Lyapunov operator with the closed loop
-        # A - B R^-1 B' S, whose eigenvalues reach 2 |A_cl|; where h times that passes RK4's
-        # stability limit (near-uncontrollable stretches make S large) the interval is cut into
-        # inner RK4 steps, elsewhere the grid step is used as it is
-        lam = 2.0 * np.linalg.norm(A[k + 1] - B[k + 1] @ Rinv @ B[k + 1].T @ Sk, 2)
-        if h * lam > _RK4_STIFF:
-            S[k] = _riccati_inner(sys, seg, Sk, t[k], t[k + 1], int(np.ceil(h * lam)), Q, Rinv)
-            continue
-        # backwards: the step's start is the interval's later end
-        AB = {0.0: (A[k + 1], B[k + 1]), 0.5: (Am[k], Bm[k]), 1.0: (A[k], B[k])}
-        Sn = rk4_step(lambda P, s: _riccati_rhs(P, *AB[s], Q, Rinv), Sk, -h)
-        S[k] = 0.5 * (Sn + Sn.T)
+        # A - B R^-1 B' S, whose eigenvalues reach 2 |A_cl|; where the inner step times that
+        # passes RK4's stability limit (near-uncontrollable stretches make S large) the grid step
+        # is cut into ceil(h * 2 |A_cl|) inner steps instead
+        k = kernels.riccati_sweep(A_all, BRB, Q, S, k, h, inner, _RK4_STIFF)
+        if k < 0:
+            break
+        lam = 2.0 * np.linalg.norm(A_all[(k + 1) * F] - BRB[(k + 1) * F] @ S[k + 1], 2)
+        S[k] = _riccati_inner(sys, seg, S[k + 1], t[k], t[k + 1], int(np.ceil(h * lam)), Q, Rinv)
+        k -= 1
+    A, B = A_all[::F], B_all[::F]
     Bt = np.swapaxes(B, -1, -2)
     K = Rinv @ Bt @ S
     SB = S @ B
     Sdot = -(Q - SB @ Rinv @ np.swapaxes(SB, -1, -2) + S @ A + np.swapaxes(A, -1, -2) @ S)
-    return GridSolution(t, x_all[:G], u_all[:G], seg.derivative(t), S, Sdot, K)
+    return GridSolution(t, x_all[::F], u_all[::F], seg.derivative(t), S, Sdot, K)
 
 
 def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str = "saltation",
@@ -130,13 +142,13 @@ def jump_matrix(sys: System, x_minus: np.ndarray, u_minus: np.ndarray, kind: str
 
 
 def tvlqr(sys: System, traj: Trajectory, S_final: np.ndarray, Q=None, R=None, substeps: int = 4,
-          jump: str = "saltation") -> list[GridSolution]:
+          jump: str = "saltation", inner: int = INNER_STEPS) -> list[GridSolution]:
     """TVLQR along a (hybrid) trajectory: Riccati per segment, S(t-) = J' S(t+) J at impacts."""
     sols: list[GridSolution] = []
     S_end = S_final
     for i in range(len(traj.segments) - 1, -1, -1):
         seg = traj.segments[i]
-        sol = tvlqr_segment(sys, seg, S_end, Q, R, substeps)
+        sol = tvlqr_segment(sys, seg, S_end, Q, R, substeps, inner)
         sols.append(sol)
         if i > 0:
             prev = traj.segments[i - 1]

@@ -59,8 +59,11 @@ def find_limit_cycle(sys: System, opts: GaitOptions | None = None, seed: int = 0
     b = np.array([opts.max_angle, opts.max_angle, opts.max_rate, opts.max_rate])
     lo = -b.copy()
 
+    # (optimality 1e-6: the gait is solved once and everything is built around it; at SNOPT's
+    # 1e-4 it stopped 1.5e-3 from the optimum, at 1e-6 1e-4 from it)
     co = CollocationOptions(knots=opts.knots, duration_bounds=opts.period_bounds, time_weight=0.0,
-                            timeout_s=opts.timeout_s, major_iterations=1000, state_bounds=(lo, b))
+                            timeout_s=opts.timeout_s, major_iterations=1000, state_bounds=(lo, b),
+                            optimality_tolerance=1e-6)
     if opts.speed is not None:
         T = L / opts.speed
         co.duration_bounds = (T, T)
