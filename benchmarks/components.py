@@ -4,12 +4,15 @@
 
 - collocation: ``lqrtree.trajopt.collocate`` against pydrake's ``DirectCollocation`` on the
   pendulum swing-up from rest (21 and 41 knots, SNOPT, the same cost  integral 15 u^2 dt + T,
-  |u| <= 3, duration in [0.2, 4] s, uniform knots, the same SNOPT tolerances), 5 solves each,
-  interleaved; ours from its default guess (straight line, random inputs, one SNOPT try: no retry,
-  no IPOPT fall-back) and from a zero-input straight line; Drake's from the straight line;
+  |u| <= 3, duration in [0.2, 4] s, uniform knots, the same SNOPT tolerances; collocate also sets
+  its "Hessian updates" 40 and "Verify level" -1, Drake's run keeps SNOPT's defaults there), 5
+  solves each, interleaved; ours from its default guess (straight line, random inputs, one SNOPT
+  try: no retry, no IPOPT fall-back) and from a zero-input straight line; Drake's from the
+  straight line (its time is the Solve; ours includes building the program, ~1.5 ms);
 - TVLQR: ``lqrtree.control.tvlqr`` against ``FiniteHorizonLinearQuadraticRegulator`` (PendulumPlant)
   on the 21-knot swing-up, final cost the goal's LQR S: time, and S(0) against Drake's at accuracy
-  1e-10;
+  1e-10; ours at its default (4 grid rows per knot interval, 2 RK4 steps per row), with 1 step
+  per row (the default before) and with 8 rows of 1 step;
 - hybrid rollouts: ``lqrtree.simulation.simulate`` of the compass gait under its gait's TVLQR
   (``BatchPolicy``, many states at once) against Drake's ``Simulator`` on pydrake's ``CompassGait``
   running the same controller (``TreeController``, zero-order hold at 5 ms) from the same states;
@@ -152,29 +155,36 @@ def bench_tvlqr(reps: int = 5) -> dict:
         res = FiniteHorizonLinearQuadraticRegulator(plant, ctx, seg.t0, seg.tf, pend.Q, pend.R, o)
         return time.perf_counter() - t0, np.array(res.S.value(seg.t0))
 
-    def ours(substeps):
+    def ours(substeps, inner=None):
+        kw = {} if inner is None else {"inner": inner}
         t0 = time.perf_counter()
-        sols = tvlqr(pend, traj, Sf, substeps=substeps)
+        sols = tvlqr(pend, traj, Sf, substeps=substeps, **kw)
         return time.perf_counter() - t0, sols[0].S[0]
 
     _, S_ref = drake(1e-10)
-    runs = {"drake_default_accuracy": [], "ours_substeps_4": [], "ours_substeps_8": []}
+    # the default: 4 grid rows per knot interval, INNER_STEPS RK4 steps per grid step; one step
+    # per grid step (the default before) and a grid of 8 rows for comparison
+    runs = {"drake_default_accuracy": [], "ours_substeps_4": [], "ours_substeps_4_inner_1": [],
+            "ours_substeps_8_inner_1": []}
     for _ in range(reps):
         runs["drake_default_accuracy"].append(drake())
         runs["ours_substeps_4"].append(ours(4))
-        runs["ours_substeps_8"].append(ours(8))
-    fig = {"nominal": f"swing-up, 21 knots, {seg.tf - seg.t0:.3f} s", "load": load()}
+        runs["ours_substeps_4_inner_1"].append(ours(4, 1))
+        runs["ours_substeps_8_inner_1"].append(ours(8, 1))
+    from lqrtree.control.tvlqr import INNER_STEPS
+    fig = {"nominal": f"swing-up, 21 knots, {seg.tf - seg.t0:.3f} s", "inner_steps_default": INNER_STEPS,
+           "load": load()}
     for name, rr in runs.items():
         S0 = rr[0][1]
         fig[name] = {"median_s": med([x[0] for x in rr]),
                      "S0_rel_err_vs_drake_1e-10": float(np.linalg.norm(S0 - S_ref) / np.linalg.norm(S_ref))}
-    for name in ("ours_substeps_4", "ours_substeps_8"):
+    for name in ("ours_substeps_4", "ours_substeps_4_inner_1", "ours_substeps_8_inner_1"):
         fig[name]["median_over_drake"] = fig[name]["median_s"] / fig["drake_default_accuracy"]["median_s"]
     print(f"TVLQR, pendulum {fig['nominal']}, {reps} runs each ({fig['load']}):")
     for name in runs:
         f = fig[name]
         ratio = f" = {f['median_over_drake']:.3f} x Drake's" if "median_over_drake" in f else ""
-        print(f"  {name:22s} median {f['median_s'] * 1e3:.1f} ms{ratio}; S(0) vs Drake at accuracy 1e-10: "
+        print(f"  {name:24s} median {f['median_s'] * 1e3:.1f} ms{ratio}; S(0) vs Drake at accuracy 1e-10: "
               f"relative {f['S0_rel_err_vs_drake_1e-10']:.1e}")
     return fig
 

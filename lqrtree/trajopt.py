@@ -123,17 +123,25 @@ class _Layout:
         return out
 
 
-def autodiff_constraint(fun):
-    """Wrap ``fun(z) -> (value, jacobian)`` for MathematicalProgram (floats or AutoDiffXd)."""
+def autodiff_constraint(fun, solve: dict | None = None):
+    """Wrap ``fun(z) -> (value, jacobian)`` for MathematicalProgram (floats or AutoDiffXd).
+
+    ``solve``: a dict whose "identity" the caller sets False before each Solve; the first AutoDiff
+    call of a solve that brings the identity gradient sets it, and the rest of that solve skip
+    the check (a Drake solver builds every call's input gradient alike: the identity, times the
+    variable scaling, which does not change within a solve)."""
 
     def wrapped(z):
         if z.dtype == object:
             val, jac = fun(ExtractValue(z).ravel())
-            dz = ExtractGradient(z)
-            # the solvers hand the binding's variables in with an identity gradient: skip the
-            # product then (at 41 knots it was a 80 x 124 x 124 matmul per evaluation)
-            if dz.shape != (len(z), len(z)) or not _is_identity(dz):
-                jac = jac @ dz
+            if solve is None or not solve["identity"]:
+                dz = ExtractGradient(z)
+                # the solvers hand the binding's variables in with an identity gradient: skip
+                # the product then (at 41 knots it was a 80 x 124 x 124 matmul per evaluation)
+                if dz.shape != (len(z), len(z)) or not _is_identity(dz):
+                    jac = jac @ dz
+                elif solve is not None:
+                    solve["identity"] = True
             return InitializeAutoDiff(val, jac).ravel()
         return fun(z)[0]
 
@@ -268,18 +276,15 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
 
     def defects(zv):
         check_time()
-        val = np.empty(n_def)
-        blocks = []
-        r = 0
-        for X, U, T in lay.unpack(zv):
-            d, Jb = _segment_defects(sys, X, U, T)
-            val[r:r + d.size] = d.ravel()
-            blocks.append(Jb.ravel())
-            r += d.size
-        jac.flat[flat] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-        return val, jac
+        parts = [_segment_defects(sys, X, U, T) for X, U, T in lay.unpack(zv)]
+        if len(parts) == 1:
+            jac.flat[flat] = parts[0][1].ravel()
+            return parts[0][0].ravel(), jac
+        jac.flat[flat] = np.concatenate([p[1].ravel() for p in parts])
+        return np.concatenate([p[0].ravel() for p in parts]), jac
 
-    b = prog.AddConstraint(autodiff_constraint(defects), np.zeros(n_def), np.zeros(n_def), z)
+    solve = {"identity": False}        # (autodiff_constraint: checked once per Solve)
+    b = prog.AddConstraint(autodiff_constraint(defects, solve), np.zeros(n_def), np.zeros(n_def), z)
     b.evaluator().SetGradientSparsityPattern(list(zip(rows.tolist(), cols.tolist())))
 
     # ---- impacts: guard(x-) = 0 and x+ = reset(x-) -------------------------------------------
@@ -420,11 +425,15 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
             so.SetOption(solver.solver_id(), "Major feasibility tolerance", opt.tolerance)
             so.SetOption(solver.solver_id(), "Major optimality tolerance", opt.optimality_tolerance)
             so.SetOption(solver.solver_id(), "Hessian updates", opt.hessian_updates)
+            # no finite-difference check of the derivatives at the first point (one evaluation
+            # of ~60 at 21 knots): they are exact, and tests/test_trajopt.py checks them
+            so.SetOption(solver.solver_id(), "Verify level", -1)
         else:
             so.SetOption(solver.solver_id(), "max_iter", opt.ipopt_iterations)
             so.SetOption(solver.solver_id(), "max_wall_time", float(remaining))
             so.SetOption(solver.solver_id(), "tol", opt.tolerance)
             so.SetOption(solver.solver_id(), "print_level", 0)
+        solve["identity"] = False
         try:
             res = solver.Solve(prog, initial_guess(variant), so)
         except _Timeout:

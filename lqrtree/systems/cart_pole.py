@@ -108,7 +108,12 @@ class CartPole(System):
         D = mc + mp * s * s
         xdd = (F + mp * s * (l * thd * thd + g * c)) / D
         thdd = (-F * c - mp * l * thd * thd * c * s - (mc + mp) * g * s) / (l * D)
-        return np.stack(np.broadcast_arrays(xd, thd, xdd, thdd), axis=-1)
+        out = np.empty(xdd.shape + (4,))           # (xdd has the broadcast shape of x and u)
+        out[..., 0] = xd
+        out[..., 1] = thd
+        out[..., 2] = xdd
+        out[..., 3] = thdd
+        return out
 
     def jacobians(self, x, u):
         x = np.asarray(x, dtype=float)

@@ -13,11 +13,17 @@ class Pendulum(System):
 
     Q, R default diag(10, 1) and [[15]]; sample_region and eval_region default the box
     [-pi, pi] x [-5, 5] (theta wrapped).
+
+    Planning defaults (:attr:`collocation_defaults`): no IPOPT fall-back after SNOPT's two tries
+    (measured, seed 0: with it 643 samples, 8 nodes, trajopt 4.5 s of a 6.7 s build, 10 failed
+    fall-backs taking 0.1-0.5 s each and 3 rescued; without it 709 samples, 9 nodes, 3.0 s;
+    both evaluate to success 1.000).
     """
 
     name = "pendulum"
     n, m = 2, 1
     state_names = ("theta", "thetadot")
+    collocation_defaults = dict(fallback=False)
     input_names = ("tau",)
     demo_x0 = (0.1, 0.0)
 
@@ -60,8 +66,10 @@ class Pendulum(System):
         th, thd = x[..., 0], x[..., 1]
         thdd = (u[..., 0] - self.damping * thd
                 - self.mass * self.gravity * self.length * np.sin(th)) / ml2
-        thd, thdd = np.broadcast_arrays(thd, thdd)
-        return np.stack([thd, thdd], axis=-1)
+        out = np.empty(thdd.shape + (2,))          # (thdd has the broadcast shape of x and u)
+        out[..., 0] = thd
+        out[..., 1] = thdd
+        return out
 
     def f_symbolic(self, x, u):
         """f with pydrake symbolic arguments (the sos verifier's exact Taylor models)."""
@@ -73,7 +81,7 @@ class Pendulum(System):
     def jacobians(self, x, u):
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
-        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        batch = x.shape[:-1] if x.shape[:-1] == u.shape[:-1] else np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         ml2 = self.mass * self.length**2
         A = np.zeros(batch + (2, 2))
         A[..., 0, 1] = 1.0
