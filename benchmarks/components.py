@@ -101,6 +101,10 @@ def ours_collocate(N: int, seed: int, guess_input_scale: float | None = None, re
 
 def bench_collocation(reps: int = 5) -> dict:
     out = {}
+    # one untimed solve of each first: the first collocate of a process loads numba's compiled
+    # kernels (~0.2 s, once), which is not a solve's time
+    ours_collocate(21, 0)
+    drake_dircol(21)
     for N in (21, 41):
         rows = {"drake": [], "ours_default_guess": [], "ours_zero_input_guess": [], "ours_with_its_retry": []}
         for k in range(reps):                          # interleaved

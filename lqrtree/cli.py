@@ -204,6 +204,8 @@ def cmd_build(a) -> int:
     from .planner import build
     from .systems import get_system
     from .progress import BuildProgress
+    import gc
+    gc.freeze()         # the modules' objects out of the collector's sweeps (they stay)
     sys_ = get_system(a.system)
     out = a.out
     if os.path.exists(out) and not os.path.isdir(out):

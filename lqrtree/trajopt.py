@@ -10,6 +10,7 @@ evaluates itself.
 """
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 
@@ -244,6 +245,21 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     back as ``success=False``, never as exceptions.  ``abort()`` returning True ends a solve early
     (a build's :class:`lqrtree.stopping.StopCondition`: out of time or interrupted).
     """
+    # no cyclic garbage collection meanwhile: the program's construction and every evaluation
+    # allocate objects by the thousand (AutoDiff scalars, symbolic terms; freed by their reference
+    # counts), which set off collections of the whole heap: ~12 % of a 21-knot solve
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        return _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess,
+                          extra_constraints, abort, end_phase)
+    finally:
+        if was:
+            gc.enable()
+
+
+def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extra_constraints,
+               abort, end_phase) -> CollocationResult:
     opt = options or CollocationOptions()
     rng = rng or np.random.default_rng(0)
     n, m = sys.n, sys.m
