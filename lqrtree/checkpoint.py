@@ -105,4 +105,20 @@ def read_checkpoint(out: str, system, opts):
         tree = load(final)
     except TreeFileError as exc:
         raise CheckpointError(str(exc)) from None
+    _remove_leftovers(out)
     return tree, state
+
+
+def _remove_leftovers(out: str) -> None:
+    """Delete what writes cut short by a kill left in ``out``: the tree writer's temporary files,
+    the checkpoint's, and a pending tree that the checkpoint does not name (read_checkpoint has
+    renamed the one it does)."""
+    import glob
+    stale = glob.glob(os.path.join(glob.escape(out), ".tree-*.npz.tmp"))
+    stale += [p for p in (os.path.join(out, CHECKPOINT + ".tmp"), os.path.join(out, PENDING))
+              if os.path.isfile(p)]
+    for path in stale:
+        try:
+            os.remove(path)
+        except OSError:
+            pass

@@ -108,10 +108,14 @@ def test_resume_of_a_finished_build_changes_nothing(uninterrupted, tmp_path):
     out.mkdir()
     for name in ("tree.npz", "checkpoint.json", "report.json"):
         (out / name).write_bytes((uninterrupted / name).read_bytes())
+    # what a kill in the middle of a write leaves behind goes with the resume
+    for name in (".tree-x1y2.npz.tmp", "checkpoint.json.tmp", ".tree.pending.npz"):
+        (out / name).write_bytes(b"cut short")
     res = _run(ARGS + ["--out", str(out), "--resume"])
     assert res.returncode == 0, res.stderr
     a, b = _arrays(out / "tree.npz"), _arrays(uninterrupted / "tree.npz")
     assert all(np.array_equal(a[k], b[k]) for k in b)
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.json", "report.json", "tree.npz"]
 
 
 def test_resume_with_other_options_or_nothing_to_resume_is_an_error(uninterrupted, tmp_path):
