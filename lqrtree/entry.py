@@ -82,8 +82,8 @@ def _in_goal(policy, t: float, X: np.ndarray) -> np.ndarray:
 
 def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None):
     """Rows for states X at time t (none held by a funnel) and whether each was checked by a
-    rollout into the goal.  ``policy``: the BatchPolicy asking; its rollouts run under a copy of
-    the same class with entry and re-look-ups off."""
+    rollout into the goal.  ``policy``: the BatchPolicy asking; its rollouts run under its
+    ``rollout_policy()`` (entry and re-look-ups off)."""
     opt = options or EntryOptions()
     sys = policy.sys
     fl = policy.fl
@@ -98,7 +98,7 @@ def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None)
         rank = np.tile(np.arange(k), len(Xa))
         r = Ca.reshape(-1)
         x = np.repeat(Xa, k, axis=0)
-        inner = type(policy)(policy.tree, relookup=False, entry=False)
+        inner = policy.rollout_policy()
         inner.reset(len(x))
         inner.piece = fl.piece[r].copy()
         inner.offset = inner.entry_clock(x, r) - t

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from .policy import BatchPolicy
+from .policy import BatchPolicy, entry_default
 from .simulation import simulate
 from .funnel import ellipsoid_samples
 from .tree import Tree
@@ -105,8 +105,7 @@ def rollouts(tree: Tree, X0: np.ndarray, *, root_only: bool = False, sigma: floa
 
 def entry_rule(tree: Tree, entry: bool | None = None) -> str:
     """How the policy picks the funnel of a state that no funnel holds (reported by evaluate)."""
-    on = BatchPolicy(tree, entry=entry).entry
-    return "by simulation (lqrtree.entry)" if on else "least V/rho"
+    return "by simulation (lqrtree.entry)" if entry_default(tree.system, entry=entry) else "least V/rho"
 
 
 def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:

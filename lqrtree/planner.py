@@ -611,6 +611,8 @@ class _Run:
     streak: int
     queue: deque
     t_start: float
+    #: the policy that :meth:`_recovered` asks, kept while the tree's flat arrays are the same
+    entry_policy: object = None
 
     def __post_init__(self):
         self.falsify = _falsifies(self.sys, self.opts)
@@ -667,7 +669,9 @@ class _Run:
         from .entry import choose
         from .policy import BatchPolicy
         t = time.perf_counter()
-        pol = BatchPolicy(self.tree, entry=True)
+        pol = self.entry_policy
+        if pol is None or pol.fl is not self.tree.flat():
+            pol = self.entry_policy = BatchPolicy(self.tree, entry=True)
         pol.reset(1)
         found = bool(choose(pol, x_s[None], 0.0, pol.entry_options)[1][0])
         self.rep.time_breakdown_s["verify"] += time.perf_counter() - t

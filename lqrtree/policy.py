@@ -17,6 +17,15 @@ from .systems.base import System
 from .trajectory import hermite_rows
 
 
+def entry_default(sys, relookup: bool = True, root_only: bool = False, entry: bool | None = None) -> bool:
+    """Whether a policy's states in no funnel choose theirs by simulation (:mod:`lqrtree.entry`):
+    ``entry`` if given, else the system's ``outside_fallback == "simulation"``, and then only for
+    policies that re-look-up (the verifiers' own test rollouts never do) and not the goal alone."""
+    if entry is not None:
+        return bool(entry)
+    return relookup and not root_only and sys.outside_fallback == "simulation"
+
+
 class BatchPolicy:
     """Vectorised tree policy over B closed loops."""
 
@@ -67,12 +76,10 @@ class BatchPolicy:
         #: (lqrtree.funnels.rollout): a loop that enters such a funnel stays on its chain, as
         #: the test rollouts did, instead of looking up again when it leaves the ellipsoids
         self.commit = tree.meta.get("branch_funnels") == "rollouts to the goal"
-        #: states that no funnel holds choose their funnel by rollouts on the model
-        #: (:mod:`lqrtree.entry`; the system's ``outside_fallback == "simulation"``); by default only
-        #: policies that re-look-up do (the verifiers' own test rollouts never do)
-        self.entry = (relookup and not root_only and self.sys.outside_fallback == "simulation"
-                      if entry is None else bool(entry))
+        #: states that no funnel holds choose their funnel by rollouts on the model (entry_default)
+        self.entry = entry_default(self.sys, relookup, root_only, entry)
         self.entry_options = EntryOptions(**getattr(self.sys, "entry_defaults", {}))
+        self._rollout_policy = None
         self.goal_piece = np.array([p.node == 0 for p in tree.pieces])
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
@@ -231,6 +238,13 @@ class BatchPolicy:
             now[ask] = ok
             commit[ask] = ok
         return r, commit, now
+
+    def rollout_policy(self) -> "BatchPolicy":
+        """The policy that entry's test rollouts run under, made once: the same tree, no entry,
+        no re-look-up (its loops are set by ``reset`` and their piece and clock)."""
+        if self._rollout_policy is None:
+            self._rollout_policy = BatchPolicy(self.tree, relookup=False, entry=False)
+        return self._rollout_policy
 
     def holds(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Whether row r's funnel slice holds each state."""

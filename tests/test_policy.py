@@ -165,7 +165,9 @@ def test_compiled_controller_gives_the_numpy_inputs(small_pendulum_tree, monkeyp
             relooks += fast._last_lookup == t
             pieces.add(fast.piece)
             x = x + dt * sys_.f(x, uf)
-    assert len(pieces) >= 5 and relooks > 0           # hand-overs and re-look-ups were exercised
+    # every piece of the tree was tracked (hand-overs exercised; the fixture tree has 5 pieces
+    # since the pendulum builds without the IPOPT fall-back, more before) and re-looked-up
+    assert len(pieces) == len(tree.pieces) >= 5 and relooks > 0
     # an outside loop that samples seldom (0.25 s): several hand-overs within one call
     for x in sys_.eval_region.sample(rng, 3):
         fast = tree.controller()
