@@ -19,6 +19,7 @@ import numpy as np
 from .control import GridSolution
 from .funnel import boundary_points, closed_loop_vdot, ellipsoid_samples, unit_directions
 from .integrate import rk4_step
+from .kernels import sampling_kernel
 from .stopping import NEVER, StopCondition
 from .systems.base import System
 
@@ -74,6 +75,7 @@ def sampling_rho(sys: System, sol: GridSolution, rho_final: float, opt: Verifier
     unit = boundary_points(sol.S, 1.0, dirs)            # (G, k, n) points with V = 1
     rho = np.empty(G)
     rho[-1] = rho_final
+    interval = sampling_kernel(sys, sol, unit)       # the same rule, compiled (None: numpy)
     for k in range(G - 2, -1, -1):
         stop.check()
         h = sol.t[k + 1] - sol.t[k]
@@ -81,6 +83,12 @@ def sampling_rho(sys: System, sol: GridSolution, rho_final: float, opt: Verifier
         if r1 <= 0:
             rho[:k + 1] = 0.0
             break
+        if interval is not None:
+            rho[k] = interval(k, r1, h, opt.growth, opt.bisection_steps)
+            if rho[k] <= 0:
+                rho[:k + 1] = 0.0
+                break
+            continue
         vd1 = np.max(_vdot_at(sys, sol, k + 1, np.sqrt(r1) * unit[k + 1]))
         # the far end's condition V̇(t_k+1) <= (r1 - r0)/h caps r0 directly
         cap = r1 - h * vd1 if vd1 > 0 else opt.growth * r1

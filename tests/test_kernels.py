@@ -84,3 +84,32 @@ def test_compiled_fixed_point_policy_is_the_numpy_one(small_pendulum_tree, monke
         slow = rollouts(tree, X0, duration=3.0)
     np.testing.assert_allclose(fast.u, slow.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-9)
+
+
+def _passive_branch(sys_, x0, duration, torque=0.0):
+    """A TVLQR grid solution along an open-loop rollout (no impact on the way)."""
+    from lqrtree.control import tvlqr
+    from lqrtree.trajectory import Segment, Trajectory
+    pol = lambda t, X: np.full((len(X), 1), torque)       # noqa: E731
+    roll = simulation.simulate(sys_, pol, np.asarray(x0, float)[None], duration, 0.01)
+    assert roll.impacts[0] == 0 and not roll.fallen[0]
+    x, u = roll.x[0], roll.u[0]
+    seg = Segment(roll.t, x, u, sys_.f(x, u))
+    return tvlqr(sys_, Trajectory([seg]), 50.0 * np.eye(4))[0]
+
+
+def test_sampling_verifier_kernel_matches_numpy(monkeypatch):
+    from lqrtree import verification
+    from lqrtree.verification import VerifierOptions, sampling_rho
+    cases = [(get_system("compass-gait"), [0.25, -0.25, -1.0, -1.2], 0.3, 0.0),
+             (get_system("cart-pole"), [0.0, 2.5, 0.0, 1.0], 0.5, 2.0)]
+    for sys_, x0, dur, torque in cases:
+        sol = _passive_branch(sys_, x0, dur, torque)
+        assert verification.sampling_kernel(sys_, sol, np.zeros((len(sol.t), 3, 4))) is not None
+        fast = sampling_rho(sys_, sol, 1.0, VerifierOptions(), np.random.default_rng(0))
+        with monkeypatch.context() as m:
+            m.setattr(verification, "sampling_kernel", lambda *a: None)
+            slow = sampling_rho(sys_, sol, 1.0, VerifierOptions(), np.random.default_rng(0))
+        assert np.all(slow[:-1] > 0) and not np.all(slow == slow[-1])     # a real search
+        np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=0)
+    assert verification.sampling_kernel(get_system("pendulum"), sol, np.zeros((1, 3, 2))) is None
