@@ -414,7 +414,7 @@ def test_compiled_controller_gives_the_numpy_inputs_on_a_walker(small_tree, walk
     for x in X:
         fast = tree.controller()
         with monkeypatch.context() as m:
-            m.setattr(kernels, "numba", None)
+            m.setattr(kernels.core, "numba", None)
             slow = tree.controller()
         assert fast._step is not None and slow._step is None
         for k in range(900):

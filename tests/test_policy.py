@@ -112,7 +112,7 @@ needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba off (not
 def _numpy_policy(monkeypatch, make):
     """``make()`` with numba off (as LQRTREE_NUMBA=0): the policy's numpy paths."""
     with monkeypatch.context() as m:
-        m.setattr(kernels, "numba", None)
+        m.setattr(kernels.core, "numba", None)
         return make()
 
 

@@ -216,7 +216,7 @@ def test_compiled_controller_gives_the_numpy_inputs_on_a_transverse_goal(transve
     sys_, fr = get_system("compass-gait"), funnel.frame
     fast = transverse_tree.controller()
     with monkeypatch.context() as m:
-        m.setattr(kernels, "numba", None)
+        m.setattr(kernels.core, "numba", None)
         slow = transverse_tree.controller()
     assert fast._step is not None and slow._step is None
     x = fr.lift(fr.t[[20]], 0.4 * np.sqrt(transverse_tree.transverse.rho[[20]])[:, None] * np.array([[0.6, 0.0, 0.8]]))[0]

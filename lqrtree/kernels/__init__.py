@@ -1,0 +1,32 @@
+"""Compiled (numba) kernels, one module per concept they speed up:
+
+* ``core``: numba itself and the dynamics (one state's f, the batch RK4 step) of the compass gait
+  and the cart-pole, under every rollout;
+* ``policy``: the single-loop policy (:class:`lqrtree.policy.TreeController`), its look-up of one
+  state and its per-call tracking, and the batch policy of trees without impacts;
+* ``rollout``: a walker's closed loops under the tree's tracking, impacts included, as
+  ``simulation.simulate`` runs them with a :class:`lqrtree.policy.BatchPolicy` that does not
+  look up again (the verifiers' impact checks, entry by simulation's test rollouts);
+* ``collocation``: the Hermite-Simpson defects of a collocation segment with their Jacobian;
+* ``riccati``: TVLQR's Riccati sweep;
+* ``verifier``: the sampling verifier's level search.
+
+For the few states of a strike search, a verifier's rollout or a single loop, numpy's per-call
+overhead is nearly all of the time.  The kernels do one state at a time in the same arithmetic,
+in the same order, as the numpy code they stand for (``tests/test_kernels.py`` and
+``tests/test_policy.py`` hold them to it).
+
+numba is a dependency (pyproject.toml); where it cannot be imported, or ``LQRTREE_NUMBA=0``, or
+the system is neither the compass gait nor the cart-pole with its own ``f``, the factories
+(``rk4_kernel``, ``sampling_kernel``, ...) return None and the numpy path runs.  Compiled once per
+machine (``cache=True``, numba's cache beside these files), so build workers do not each pay the
+compilation.
+"""
+from .collocation import hermite_simpson_defects, hermite_simpson_midpoints
+from .core import available, rk4_kernel
+from .policy import control_kernel, fixed_point_policy, lookup_kernel
+from .riccati import riccati_sweep
+from .verifier import sampling_kernel
+
+__all__ = ["available", "rk4_kernel", "control_kernel", "fixed_point_policy", "lookup_kernel",
+           "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel"]
