@@ -103,6 +103,37 @@ class BatchPolicy:
                 c(fl.K, dtype=float), c(fl.u0, dtype=float), c(self.sys.wrap_mask, dtype=bool),
                 c(self.sys.u_min, dtype=float), c(self.sys.u_max, dtype=float))
 
+        # a walker's loops that never look up on their own (the verifiers' and entry's test
+        # rollouts): simulation.simulate runs them in one compiled loop (kernels.rollout)
+        self._walker = None
+        if self.hybrid and self.tv is None and not self.relookup and not self.entry:
+            self._walker = kernels.walker_rollout_kernel(
+                self.sys, fl, self._pieces(), self.impact, self.allowed, self.out_allowed, self.by_cost)
+
+    def _pieces(self) -> dict:
+        """The per-piece arrays of the compiled tracking (kernels.control_kernel)."""
+        return dict(offsets=self.fl.offsets[:-1], G=self.G, next_piece=self.next_piece,
+                    held=self.stationary | self.impact, stay=self.stay, t0=self.t0, tf=self.tf, h=self.h,
+                    next_t=self.next_t)
+
+    def compiled_rollout(self, x0: np.ndarray, duration: float, dt: float, t0: float = 0.0,
+                         stop_on_fall: bool = True):
+        """``simulation.simulate``'s rollout of these loops, noise-free, by one compiled loop: the
+        Rollout's fields, the loops' piece, clock and last sample updated as the numpy calls
+        would; None where it does not apply (not a walker's policy without re-look-ups and entry,
+        numba off, a loop not yet placed on a piece).  Loops that fell keep the state they fell
+        at, as in numpy, but their piece and clock are not followed further."""
+        if self._walker is None or len(self.piece) != len(x0) or (self.piece < 0).any():
+            return None
+        c = np.ascontiguousarray
+        piece, offset = c(self.piece, dtype=np.int64).copy(), c(self.offset, dtype=float).copy()
+        x_prev, t_prev, u_prev = (c(self.x_prev, dtype=float).copy(), c(self.t_prev, dtype=float).copy(),
+                                  c(self.u_prev, dtype=float).copy())
+        out = self._walker(x0, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt,
+                           self.feedforward_lead, self.impact_clock == "resync", stop_on_fall)
+        self.piece, self.offset, self.x_prev, self.t_prev, self.u_prev = piece, offset, x_prev, t_prev, u_prev
+        return out
+
     # ---- state --------------------------------------------------------------------------
     def reset(self, batch: int = 1) -> None:
         self.piece = np.full(batch, -1)
@@ -435,10 +466,7 @@ class TreeController:
         self._shape, self._m = (tree.system.n,), tree.system.m
         #: the compiled call (lqrtree.kernels.control_kernel; None: numpy), made and run once here
         #: with the compiled look-up, so that no call of the loop pays their loading (or compiling)
-        self._step = kernels.control_kernel(
-            b.sys, b.fl, dict(offsets=b.fl.offsets[:-1], G=b.G, next_piece=b.next_piece,
-                              held=b.stationary | b.impact, stay=b.stay, t0=b.t0, tf=b.tf, h=b.h,
-                              next_t=b.next_t))
+        self._step = kernels.control_kernel(b.sys, b.fl, b._pieces())
         if self._step is not None:
             self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, True, 1.0, False, 0.0, np.empty(len(self._umin)))
             b.lookup_rows(b.fl.x0[:1].copy())

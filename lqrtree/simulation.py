@@ -93,8 +93,15 @@ def _step_hybrid(sys: System, x: np.ndarray, u: np.ndarray, dt: float):
 def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0.01, *,
              sigma: float = 0.0, rng: np.random.Generator | None = None, t0: float = 0.0,
              stop_on_fall: bool = True) -> Rollout:
-    """Run ``policy(t, X) -> U`` (batched over rows of X) from the states ``x0`` (B, n)."""
+    """Run ``policy(t, X) -> U`` (batched over rows of X) from the states ``x0`` (B, n).  A policy
+    with a ``compiled_rollout`` (a walker's tree policy without re-look-ups) runs noise-free
+    rollouts itself, in one compiled loop with this function's arithmetic."""
     x = np.atleast_2d(np.asarray(x0, float)).copy()
+    fast = getattr(policy, "compiled_rollout", None)
+    if fast is not None and sigma == 0:
+        out = fast(x, duration, dt, t0, stop_on_fall)
+        if out is not None:
+            return Rollout(*out)
     B = len(x)
     steps = int(round(duration / dt))
     rng = rng or np.random.default_rng(0)

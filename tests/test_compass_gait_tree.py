@@ -425,3 +425,57 @@ def test_compiled_controller_gives_the_numpy_inputs_on_a_walker(small_tree, walk
             x, hit = _step_hybrid(walker, x[None], uf[None], dt)[:2]
             x, strikes = x[0], strikes + int(np.any(hit))
     assert strikes >= 4 and len(pieces) >= 3
+
+
+def test_compiled_walker_rollouts_are_the_numpy_ones(small_tree, walker, monkeypatch):
+    # closed loops without re-look-ups (the verifiers' and entry's test rollouts) from region
+    # states entered at their nearest pieces: through strikes (expected and not), falls and
+    # hand-overs, the compiled loop gives numpy's states, inputs, impacts and final clocks
+    from lqrtree import kernels
+    from lqrtree.policy import BatchPolicy
+    from lqrtree.simulation import simulate
+    if not kernels.available():
+        pytest.skip("numba off (not installed or LQRTREE_NUMBA=0)")
+    tree, _ = small_tree
+    rng = np.random.default_rng(5)
+    X = walker.sample_states(walker.sample_region, rng, 240)
+    X = X[walker.admissible(X)]
+    # and states just before the gait's strike placed on pieces that end without one
+    gait = tree.pieces[0].sol
+    calm = np.nonzero([not p.impact for p in tree.pieces])[0]
+    assert len(calm)
+    Xs = gait.x0[-6:-1][rng.integers(0, 5, 40)] + rng.normal(0, 0.005, (40, 4))
+    at = np.array([tree.flat().offsets[p] for p in calm[rng.integers(0, len(calm), 40)]])
+    X = np.concatenate([X, Xs])
+    entered = []
+
+    def run(compiled):
+        pol = BatchPolicy(tree, relookup=False, entry=False)
+        assert pol._walker is not None
+        if not compiled:
+            pol._walker = None
+            enter = pol._enter
+            pol._enter = lambda which, t, x: (entered.append(int(which.sum())), enter(which, t, x))
+        pol.reset(len(X))
+        r = np.concatenate([pol.lookup(X[:-len(at)]), at])
+        pol.piece, pol.offset = pol.fl.piece[r].copy(), pol.entry_clock(X, r)
+        a = simulate(walker, pol, X, 0.4, walker.control_dt)
+        b = simulate(walker, pol, a.x[:, -1], 1.6, walker.control_dt, t0=0.4)
+        return a, b, pol
+
+    fast, slow = run(True), run(False)
+    for a, b in zip(fast[:2], slow[:2]):
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(a.impacts, b.impacts)
+        np.testing.assert_array_equal(a.fallen, b.fallen)
+        for s, t in zip(a.impact_times, b.impact_times):
+            np.testing.assert_allclose(s, t, rtol=0, atol=1e-12)
+    live = ~fast[1].fallen
+    np.testing.assert_array_equal(fast[2].piece[live], slow[2].piece[live])
+    np.testing.assert_allclose(fast[2].offset[live], slow[2].offset[live], rtol=0, atol=1e-9)
+    # the cases the loop has to get right all occur: strikes, falls, loops still walking, and
+    # strikes on pieces that expect none (a look-up and entry in the middle of the rollout)
+    total = fast[0].impacts + fast[1].impacts
+    assert (total >= 2).sum() >= 10 and fast[1].fallen.sum() >= 10 and live.sum() >= 10
+    assert sum(entered) >= 3

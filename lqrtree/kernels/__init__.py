@@ -26,7 +26,9 @@ from .collocation import hermite_simpson_defects, hermite_simpson_midpoints
 from .core import available, rk4_kernel
 from .policy import control_kernel, fixed_point_policy, lookup_kernel
 from .riccati import riccati_sweep
+from .rollout import walker_rollout_kernel
 from .verifier import sampling_kernel
 
 __all__ = ["available", "rk4_kernel", "control_kernel", "fixed_point_policy", "lookup_kernel",
-           "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel"]
+           "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel",
+           "walker_rollout_kernel"]

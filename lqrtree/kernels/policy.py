@@ -93,7 +93,6 @@ def _grid(p, tau, pint, pflt):
 def _track_rows(t, x, p, offset, pint, pflt, rows, sysv, d):
     """TreeController._rows: hand over at the ends of pieces, then the rows around the clock and
     the wrapped deviation d from the (Hermite-interpolated, end-extended) nominal."""
-    n = x.shape[0]
     tau = t + offset
     if not pint[p, 3]:
         for _ in range(8):
@@ -104,6 +103,15 @@ def _track_rows(t, x, p, offset, pint, pflt, rows, sysv, d):
             tau = t + offset
             if pint[p, 3]:
                 break
+    i0, i1, a = _deviation(x, p, tau, pint, pflt, rows, sysv, d)
+    return p, offset, i0, i1, a
+
+
+@_jit(inline="always")
+def _deviation(x, p, tau, pint, pflt, rows, sysv, d):
+    """The rows (i0, i1) around clock tau on piece p, the weight a between them, and into d the
+    wrapped deviation of x from the (Hermite-interpolated, end-extended) nominal there."""
+    n = x.shape[0]
     i0, i1, a = _grid(p, tau, pint, pflt)
     G, hp = pint[p, 1], pflt[p, 2]
     a2, a3 = a * a, a * a * a
@@ -122,7 +130,7 @@ def _track_rows(t, x, p, offset, pint, pflt, rows, sysv, d):
         if sysv[2 * m + k] != 0.0:
             dk = (dk + np.pi) % (2 * np.pi) - np.pi
         d[k] = dk
-    return p, offset, i0, i1, a
+    return i0, i1, a
 
 
 @_jit()

@@ -1,0 +1,247 @@
+"""A walker's closed loops under the tree's tracking, impacts included, compiled: what
+``simulation.simulate`` does with a :class:`lqrtree.policy.BatchPolicy` that never looks up again
+on its own (the verifiers' impact checks, the cycle's basin, entry by simulation's test rollouts).
+
+Each loop in turn, step by step, in the numpy code's arithmetic and order:
+the policy's call (an impact seen in the state stream: the expected one re-synchronises the clock
+at the post-impact piece, estimated from the guard's rate; an unexpected one looks the state up
+and enters the funnel found at its refined clock; hand-overs at the ends of pieces; the TVLQR
+input, the nominal input fed forward half a sample), then one RK4 step with the strike searched
+(Illinois) and the reset applied, and a fallen loop frozen.  Only the compass gait's own model.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import core
+from .core import _COMPASS_GAIT, _dynamics, _f, _jit
+from .policy import _control, _deviation, _lookup_one
+
+#: the compass gait's methods the kernel stands for: a subclass that changes one runs in numpy
+_WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "_velocity_map", "fallen",
+                   "impact_detected", "wrap", "saturate")
+
+
+@_jit(inline="always")
+def _rk4_one(p, x, tau, h, out, k1, k2, k3, k4, y):
+    """simulation._rk4 of one compass-gait state (kernels.core._rk4's arithmetic)."""
+    _f(_COMPASS_GAIT, p, x[0], x[1], x[2], x[3], tau, k1)
+    for j in range(4):
+        y[j] = x[j] + 0.5 * h * k1[j]
+    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k2)
+    for j in range(4):
+        y[j] = x[j] + 0.5 * h * k2[j]
+    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k3)
+    for j in range(4):
+        y[j] = x[j] + h * k3[j]
+    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k4)
+    for j in range(4):
+        out[j] = x[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j])
+
+
+@_jit(inline="always")
+def _guard(slope, x):
+    return 2.0 * slope - x[1] - x[0]
+
+
+@_jit(inline="always")
+def _reset(p, x, out):
+    """CompassGait.reset: the legs swap, velocities by angular momentum (its _velocity_map)."""
+    m, mh, a, b, l = p[0], p[1], p[2], p[3], p[4]
+    sw, st = x[0], x[1]
+    c = np.cos(sw - st)
+    tp00, tp01 = m * b * (b - l * c), m * l * (l - b * c) + m * a * a + mh * l * l
+    tp10, tp11 = m * b * b, -m * b * l * c
+    tm00, tm01 = -m * a * b, -m * a * b + (mh * l * l + 2 * m * l * a) * c
+    tm10, tm11 = 0.0, -m * a * b
+    det = tp00 * tp11 - tp01 * tp10
+    i00, i01, i10, i11 = tp11 / det, -tp01 / det, -tp10 / det, tp00 / det
+    w00, w01 = i00 * tm00 + i01 * tm10, i00 * tm01 + i01 * tm11
+    w10, w11 = i10 * tm00 + i11 * tm10, i10 * tm01 + i11 * tm11
+    v0, v1 = x[2], x[3]
+    out[0], out[1] = st, sw
+    out[2], out[3] = w00 * v0 + w01 * v1, w10 * v0 + w11 * v1
+
+
+@_jit(inline="always")
+def _impact_detected(xp, x):
+    same = abs(x[0] - xp[0]) + abs(x[1] - xp[1])
+    swapped = abs(x[0] - xp[1]) + abs(x[1] - xp[0])
+    return swapped < 0.5 * same and xp[0] < xp[1] and x[0] > x[1]
+
+
+@_jit(inline="always")
+def _step_hybrid(p, slope, x, tau, dt, xn, xc, xplus, k1, k2, k3, k4, y):
+    """simulation._step_hybrid of one state into xn; returns (impacted, crossing fraction)."""
+    _rk4_one(p, x, tau, dt, xn, k1, k2, k3, k4, y)
+    g0, g1 = _guard(slope, x), _guard(slope, xn)
+    if not (g0 > 0 and g1 <= 0):
+        return False, 1.0
+    # simulation._crossing: bracketed Illinois search, kept on the far side of the guard
+    lo, hi, glo, ghi, side = 0.0, 1.0, g0, g1, 0
+    for _ in range(60):
+        denom = glo - ghi
+        s = (lo * -ghi + hi * glo) / denom if denom > 0 else 0.5 * (lo + hi)
+        s = min(max(s, lo), hi)
+        _rk4_one(p, x, tau, s * dt, xc, k1, k2, k3, k4, y)
+        gs = _guard(slope, xc)
+        below = gs <= 0
+        if below:
+            if side == 1:
+                glo = 0.5 * glo
+            ghi, hi = gs, s
+        else:
+            if side == -1:
+                ghi = 0.5 * ghi
+            glo, lo = gs, s
+        side = 1 if below else -1
+        if not (hi - lo > 1e-11 and abs(gs) > 0):
+            break
+    _rk4_one(p, x, tau, hi * dt, xc, k1, k2, k3, k4, y)
+    if not xc[0] < xc[1]:                      # guard_active: only a swing leg in front strikes
+        return False, 1.0
+    _reset(p, xc, xplus)
+    _rk4_one(p, xplus, tau, (1 - hi) * dt, xn, k1, k2, k3, k4, y)
+    return True, hi
+
+
+@_jit(inline="always")
+def _entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d):
+    """BatchPolicy.entry_clock of a walker's state x on flat row r: two Newton steps along the
+    nominal's velocity from the row's time, each within a grid step, clamped to the piece."""
+    n = x.shape[0]
+    cS = 2 * n + (sysv.shape[0] - n) // 2 * (n + 1)
+    pc, tau = fpiece[r], ft[r]
+    for _ in range(2):
+        i0, i1, a = _deviation(x, pc, tau, pint, pflt, rows, sysv, d)
+        num, den = 0.0, 0.0
+        for i in range(n):
+            xi = (1 - a) * rows[i0, n + i] + a * rows[i1, n + i]
+            sd, sx = 0.0, 0.0
+            for j in range(n):
+                xj = (1 - a) * rows[i0, n + j] + a * rows[i1, n + j]
+                sd += rows[r, cS + i * n + j] * d[j]
+                sx += rows[r, cS + i * n + j] * xj
+            num += xi * sd
+            den += xi * sx
+        h = pflt[pc, 2]
+        step = min(max(num / max(den, 1e-12), -h), h)
+        tau = min(max(tau + step, pflt[pc, 0]), pflt[pc, 1])
+    return tau
+
+
+@_jit()
+def _walker_rollout(p, slope, X, piece, offset, xprev, tprev, uprev, known, t0, dt, steps, lead,
+                    resync, freeze, pint, pflt, rows, sysv, imp, fpiece, ft,
+                    lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost,
+                    xs, us, impacts, fallen, itimes, nimp):
+    B, n = X.shape
+    m = us.shape[2]
+    x, xn, xc, xplus = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    k1, k2, k3, k4, y, d = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    u = np.empty(m)
+    for i in range(B):
+        for j in range(n):
+            x[j] = X[i, j]
+            xs[i, 0, j] = x[j]
+        pc, off, tp, kn = piece[i], offset[i], tprev[i], known[i]
+        fell = False
+        for k in range(steps):
+            t = t0 + dt * k
+            # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry)
+            enter = False
+            if kn and _impact_detected(xprev[i], x):
+                if imp[pc]:
+                    # _impact_time: the last pre-impact sample's guard over its rate, input held
+                    _f(_COMPASS_GAIT, p, xprev[i, 0], xprev[i, 1], xprev[i, 2], xprev[i, 3], uprev[i, 0], k1)
+                    rate = -k1[0] - k1[1]
+                    g = _guard(slope, xprev[i])
+                    dti = -g / rate if rate < 0 else t - tp
+                    t_imp = min(max(tp + dti, tp), t)
+                    pn = pint[pc, 2]
+                    if resync:
+                        off = pflt[pn, 0] - t_imp
+                    else:
+                        late = (t_imp + off) - pflt[pc, 1]
+                        off = pflt[pn, 0] + late - t_imp
+                    pc = pn
+                else:
+                    enter = True
+            hold = max(t - tp, 0.0) if kn else 0.0
+            for j in range(n):
+                xprev[i, j] = x[j]
+            tp, kn = t, True
+            if enter:
+                r = _lookup_one(x, lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost)
+                pc = fpiece[r]
+                off = _entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d) - t
+            pc, off, _ = _control(t, x, pc, off, False, 0.0, True, lead * hold, pint, pflt, rows, sysv, u)
+            for j in range(m):
+                uprev[i, j] = u[j]
+                us[i, k, j] = u[j]
+            # ---- the step (simulation.simulate)
+            hit, frac = _step_hybrid(p, slope, x, u[0], dt, xn, xc, xplus, k1, k2, k3, k4, y)
+            if hit:
+                impacts[i] += 1
+                itimes[i, nimp[i]] = t + frac * dt
+                nimp[i] += 1
+            bad = (abs(xn[0] - slope) >= np.pi / 2) or (abs(xn[1] - slope) >= np.pi / 2)
+            for j in range(n):
+                if not np.isfinite(xn[j]):
+                    bad = True
+            if not (freeze and (bad or fell)):
+                for j in range(n):
+                    x[j] = xn[j]
+            fell = fell or bad
+            for j in range(n):
+                xs[i, k + 1, j] = x[j]
+        piece[i], offset[i], tprev[i], known[i] = pc, off, tp, kn
+        fallen[i] = fell
+        if steps:
+            for j in range(m):
+                us[i, steps, j] = us[i, steps - 1, j]
+
+
+def walker_rollout_kernel(sys, fl, pieces: dict, impact: np.ndarray, allowed, out_allowed, by_cost: bool):
+    """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze) ->
+    (T, xs, us, impacts, fallen, impact_times)`` (``lead``: the feed-forward fraction of a sample;
+    ``resync``: an impact restarts the clock; ``freeze``: a fallen loop stays put) for the compass gait's own model over the flat rows ``fl``
+    and the per-piece arrays ``pieces`` (as :func:`lqrtree.kernels.policy.control_kernel`;
+    ``impact``: the pieces that end in an impact), updating the loops' piece, offset, x_prev,
+    t_prev and u_prev in place; None where numba is off or the model is not the compass gait's."""
+    from ..systems.compass_gait import CompassGait
+    if not core.available() or not isinstance(sys, CompassGait) or sys.m != 1 or \
+            any(getattr(type(sys), k) is not getattr(CompassGait, k) for k in _WALKER_METHODS):
+        return None
+    _, p = _dynamics(sys)
+    c = np.ascontiguousarray
+    pint = c(np.stack([pieces["offsets"], pieces["G"], pieces["next_piece"], pieces["held"], pieces["stay"]],
+                      axis=1).astype(np.int64))
+    pflt = c(np.stack([pieces["t0"], pieces["tf"], pieces["h"], pieces["next_t"]], axis=1).astype(float))
+    R = len(fl.rho)
+    rows = c(np.concatenate([fl.x0, fl.xd0, fl.u0, fl.K.reshape(R, -1), fl.S.reshape(R, -1), fl.rho[:, None]],
+                            axis=1), float)
+    sysv = np.concatenate([sys.u_min, sys.u_max, sys.wrap_mask]).astype(float)
+    look = (c(fl.x0, float), c(fl.hw, float), c(fl.S, float), c(fl.rho, float), c(fl.tgo, float),
+            c(np.broadcast_to(allowed, fl.rho.shape), bool), c(np.broadcast_to(out_allowed, fl.rho.shape), bool),
+            c(sys.wrap_mask, bool), bool(by_cost))
+    fixed = (pint, pflt, rows, sysv, c(impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + look
+    slope = float(sys.slope)
+
+    def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze=True):
+        X = c(X, float)
+        B, n = X.shape
+        steps = int(round(duration / dt))
+        known = np.all(np.isfinite(x_prev), axis=1)
+        xs = np.empty((B, steps + 1, n))
+        us = np.zeros((B, steps + 1, sys.m))
+        impacts, fallen = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
+        itimes, nimp = np.empty((B, max(steps, 1))), np.zeros(B, dtype=np.int64)
+        _walker_rollout(p, slope, X, piece, offset, x_prev, t_prev, u_prev, known, float(t0), float(dt),
+                        steps, float(lead), bool(resync), bool(freeze), *fixed,
+                        xs, us, impacts, fallen, itimes, nimp)
+        T = t0 + dt * np.arange(steps + 1)
+        times = [itimes[b, :nimp[b]].tolist() for b in range(B)]
+        return T, xs, us, impacts, fallen, times
+
+    return run
