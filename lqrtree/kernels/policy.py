@@ -188,13 +188,11 @@ def lookup_kernel(sys, fl, allowed: np.ndarray, out_allowed: np.ndarray, by_cost
     return row
 
 
-def control_kernel(sys, fl, pieces: dict):
-    """``step(t, x, p, offset, check, margin, ff, lead, u) -> (p, offset, status)``: the single loop's
-    tracking call (:func:`_control`) over the flat rows ``fl`` and the per-piece arrays
-    ``pieces`` (offsets, G, next_piece, held, stay, t0, tf, h, next_t), compiled; None where numba
-    is off."""
-    if not core.available():
-        return None
+def tracking_arrays(sys, fl, pieces: dict):
+    """The arguments of :func:`_control` that do not change between calls: per piece ``pint``
+    (first row, rows, next piece, hands over on no clock, stays) and ``pflt`` (t0, tf, grid step,
+    entry time on the next piece), per row ``rows`` (x0, xd0, u0, K, S, rho flattened), and
+    ``sysv`` (u_min, u_max, wrap mask)."""
     c = np.ascontiguousarray
     pint = c(np.stack([pieces["offsets"], pieces["G"], pieces["next_piece"], pieces["held"], pieces["stay"]],
                       axis=1).astype(np.int64))
@@ -204,6 +202,17 @@ def control_kernel(sys, fl, pieces: dict):
     rows = c(np.concatenate([fl.x0, fl.xd0, fl.u0, fl.K.reshape(R, -1), fl.S.reshape(R, -1), fl.rho[:, None]],
                             axis=1), float)
     sysv = np.concatenate([sys.u_min, sys.u_max, sys.wrap_mask]).astype(float)
+    return pint, pflt, rows, sysv
+
+
+def control_kernel(sys, fl, pieces: dict):
+    """``step(t, x, p, offset, check, margin, ff, lead, u) -> (p, offset, status)``: the single loop's
+    tracking call (:func:`_control`) over the flat rows ``fl`` and the per-piece arrays
+    ``pieces`` (offsets, G, next_piece, held, stay, t0, tf, h, next_t), compiled; None where numba
+    is off."""
+    if not core.available():
+        return None
+    pint, pflt, rows, sysv = tracking_arrays(sys, fl, pieces)
 
     def step(t, x, p, offset, check, margin, ff, lead, u):
         return _control(t, x, p, offset, check, margin, ff, lead, pint, pflt, rows, sysv, u)

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import core
 from .core import _COMPASS_GAIT, _dynamics, _f, _jit
-from .policy import _control, _deviation, _lookup_one
+from .policy import _control, _deviation, _lookup_one, tracking_arrays
 
 #: the compass gait's methods the kernel stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "_velocity_map", "fallen",
@@ -215,13 +215,7 @@ def walker_rollout_kernel(sys, fl, pieces: dict, impact: np.ndarray, allowed, ou
         return None
     _, p = _dynamics(sys)
     c = np.ascontiguousarray
-    pint = c(np.stack([pieces["offsets"], pieces["G"], pieces["next_piece"], pieces["held"], pieces["stay"]],
-                      axis=1).astype(np.int64))
-    pflt = c(np.stack([pieces["t0"], pieces["tf"], pieces["h"], pieces["next_t"]], axis=1).astype(float))
-    R = len(fl.rho)
-    rows = c(np.concatenate([fl.x0, fl.xd0, fl.u0, fl.K.reshape(R, -1), fl.S.reshape(R, -1), fl.rho[:, None]],
-                            axis=1), float)
-    sysv = np.concatenate([sys.u_min, sys.u_max, sys.wrap_mask]).astype(float)
+    pint, pflt, rows, sysv = tracking_arrays(sys, fl, pieces)
     look = (c(fl.x0, float), c(fl.hw, float), c(fl.S, float), c(fl.rho, float), c(fl.tgo, float),
             c(np.broadcast_to(allowed, fl.rho.shape), bool), c(np.broadcast_to(out_allowed, fl.rho.shape), bool),
             c(sys.wrap_mask, bool), bool(by_cost))
