@@ -153,6 +153,16 @@ def _is_identity(a: np.ndarray) -> bool:
     return bool(np.all(a.ravel()[::len(a) + 1] == 1.0)) and np.count_nonzero(a) == len(a)
 
 
+def model_derivatives(sys: System):
+    """``fj(X, U) -> (f, A, B)`` of a batch of knots: compiled where the kernels have the model
+    (lqrtree.kernels.jacobians_kernel), else the system's own f and jacobians."""
+    fj = kernels.jacobians_kernel(sys)
+    if fj is None:
+        def fj(X, U):
+            return (sys.f(X, U),) + tuple(sys.jacobians(X, U))
+    return fj
+
+
 def _segment_defects(sys: System, X, U, T):
     """Hermite-Simpson defects of one segment per unit time, (N-1, n), and their Jacobian blocks
     (N-1, n, 2n + 2m + 1): columns x_k, x_k+1, u_k, u_k+1, T (the order of ``_defect_pattern``).
@@ -167,11 +177,10 @@ def _segment_defects(sys: System, X, U, T):
     N, n = X.shape
     m = U.shape[1]
     h = T / (N - 1)
-    F = sys.f(X, U)
-    A, B = sys.jacobians(X, U)
+    fj = model_derivatives(sys)
+    F, A, B = fj(X, U)
     xc, uc = kernels.hermite_simpson_midpoints(X, U, F, h)
-    Fc = sys.f(xc, uc)
-    Ac, Bc = sys.jacobians(xc, uc)
+    Fc, Ac, Bc = fj(xc, uc)
     d, J = np.empty((N - 1, n)), np.empty((N - 1, n, 2 * n + 2 * m + 1))
     kernels.hermite_simpson_defects(X, F, A, B, Fc, Ac, Bc, h, T, d, J)
     return d, J
@@ -304,14 +313,21 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
     b.evaluator().SetGradientSparsityPattern(list(zip(rows.tolist(), cols.tolist())))
 
     # ---- impacts: guard(x-) = 0 and x+ = reset(x-) -------------------------------------------
+    rj = kernels.reset_kernel(sys)          # the reset and its Jacobian compiled (None: numpy)
+    if rj is None:
+        def rj(x):
+            return sys.reset(x), sys.reset_jacobian(x)
+    fj = model_derivatives(sys)
+
     def impact_constraint(src_idx, dst_idx):
         def fun(zv):
             xm, xp = zv[: n], zv[n:]
             g = sys.guard(xm)
-            val = np.concatenate([[g], xp - sys.reset(xm)])
+            r, Jr = rj(xm)
+            val = np.concatenate([[g], xp - r])
             jac = np.zeros((n + 1, 2 * n))
             jac[0, :n] = sys.guard_gradient(xm)
-            jac[1:, :n] = -sys.reset_jacobian(xm)
+            jac[1:, :n] = -Jr
             jac[1:, n:] = np.eye(n)
             return val, jac
         vars_ = np.concatenate([z[src_idx], z[dst_idx]])
@@ -323,8 +339,8 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
         def fun(zv):
             xm, um = zv[:n], zv[n:]
             gg = sys.guard_gradient(xm)
-            A, B = sys.jacobians(xm, um)
-            return np.array([gg @ sys.f(xm, um)]), np.concatenate([gg @ A, gg @ B])[None]
+            F, A, B = fj(xm[None], um[None])
+            return np.array([gg @ F[0]]), np.concatenate([gg @ A[0], gg @ B[0]])[None]
         prog.AddConstraint(autodiff_constraint(fun), np.array([-np.inf]), np.array([-opt.strike_rate_min]),
                            np.concatenate([z[src_idx], z[u_idx]]))
 

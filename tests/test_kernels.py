@@ -113,3 +113,25 @@ def test_sampling_verifier_kernel_matches_numpy(monkeypatch):
         assert np.all(slow[:-1] > 0) and not np.all(slow == slow[-1])     # a real search
         np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=0)
     assert verification.sampling_kernel(get_system("pendulum"), sol, np.zeros((1, 3, 2))) is None
+
+
+def test_compiled_walker_model_derivatives_are_the_numpy_ones():
+    w = get_system("compass-gait")
+    rng = np.random.default_rng(2)
+    X, U = rng.uniform([-1, -1, -4, -4], [1, 1, 4, 4], (300, 4)), rng.uniform(-3, 3, (300, 1))
+    F, A, B = kernels.jacobians_kernel(w)(X, U)
+    A2, B2 = w.jacobians(X, U)
+    np.testing.assert_array_equal(F, w.f(X, U))
+    np.testing.assert_allclose(A, A2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(B, B2, rtol=0, atol=1e-12)
+    rj = kernels.reset_kernel(w)
+    for x in X[:100]:
+        r, J = rj(x)
+        np.testing.assert_allclose(r, w.reset(x), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(J, w.reset_jacobian(x), rtol=0, atol=1e-12)
+
+    class Other(CompassGait):
+        def reset(self, x):
+            return super().reset(x)
+    assert kernels.reset_kernel(Other()) is None and kernels.jacobians_kernel(Other()) is not None
+    assert kernels.jacobians_kernel(get_system("cart-pole")) is None

@@ -23,12 +23,12 @@ machine (``cache=True``, numba's cache beside these files), so build workers do 
 compilation.
 """
 from .collocation import hermite_simpson_defects, hermite_simpson_midpoints
-from .core import available, rk4_kernel
+from .core import available, jacobians_kernel, reset_kernel, rk4_kernel
 from .policy import control_kernel, fixed_point_policy, lookup_kernel
 from .riccati import riccati_sweep
 from .rollout import walker_rollout_kernel
 from .verifier import sampling_kernel
 
-__all__ = ["available", "rk4_kernel", "control_kernel", "fixed_point_policy", "lookup_kernel",
+__all__ = ["available", "rk4_kernel", "jacobians_kernel", "reset_kernel", "control_kernel", "fixed_point_policy", "lookup_kernel",
            "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel",
            "walker_rollout_kernel"]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import core
-from .core import _COMPASS_GAIT, _dynamics, _f, _jit
+from .core import _COMPASS_GAIT, _cg_velocity_map, _dynamics, _f, _jit
 from .policy import _control, _deviation, _lookup_one, tracking_arrays
 
 #: the compass gait's methods the kernel stands for: a subclass that changes one runs in numpy
@@ -47,17 +47,8 @@ def _guard(slope, x):
 @_jit(inline="always")
 def _reset(p, x, out):
     """CompassGait.reset: the legs swap, velocities by angular momentum (its _velocity_map)."""
-    m, mh, a, b, l = p[0], p[1], p[2], p[3], p[4]
     sw, st = x[0], x[1]
-    c = np.cos(sw - st)
-    tp00, tp01 = m * b * (b - l * c), m * l * (l - b * c) + m * a * a + mh * l * l
-    tp10, tp11 = m * b * b, -m * b * l * c
-    tm00, tm01 = -m * a * b, -m * a * b + (mh * l * l + 2 * m * l * a) * c
-    tm10, tm11 = 0.0, -m * a * b
-    det = tp00 * tp11 - tp01 * tp10
-    i00, i01, i10, i11 = tp11 / det, -tp01 / det, -tp10 / det, tp00 / det
-    w00, w01 = i00 * tm00 + i01 * tm10, i00 * tm01 + i01 * tm11
-    w10, w11 = i10 * tm00 + i11 * tm10, i10 * tm01 + i11 * tm11
+    w00, w01, w10, w11, _, _, _, _ = _cg_velocity_map(p, np.cos(sw - st))
     v0, v1 = x[2], x[3]
     out[0], out[1] = st, sw
     out[2], out[3] = w00 * v0 + w01 * v1, w10 * v0 + w11 * v1
