@@ -479,3 +479,21 @@ def test_compiled_walker_rollouts_are_the_numpy_ones(small_tree, walker, monkeyp
     total = fast[0].impacts + fast[1].impacts
     assert (total >= 2).sum() >= 10 and fast[1].fallen.sum() >= 10 and live.sum() >= 10
     assert sum(entered) >= 3
+
+
+def test_compiled_cycle_sets_are_the_numpy_ones(small_tree, walker, monkeypatch):
+    from lqrtree import kernels
+    from lqrtree.cycle import sets
+    if not kernels.available():
+        pytest.skip("numba off (not installed or LQRTREE_NUMBA=0)")
+    tree, _ = small_tree
+    gait = tree.pieces[0].sol
+    rng = np.random.default_rng(6)
+    X = np.concatenate([gait.x0[rng.integers(0, len(gait.t), 300)] + rng.normal(0, 0.01, (300, 4)),
+                        walker.sample_states(walker.sample_region, rng, 100)])
+    fast = [sets.in_cycle_set(tree, X, of) for of in ("core", "basin")]
+    monkeypatch.setattr(sets, "scan_kernel", lambda sys: None)
+    slow = [sets.in_cycle_set(tree, X, of) for of in ("core", "basin")]
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+        assert 0 < a.sum() < len(X)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..kernels.sets import scan_kernel
 from ..trajectory import hermite_rows
 
 
@@ -43,13 +44,18 @@ def in_cycle_set(tree, X: np.ndarray, of: str = "core") -> np.ndarray:
     # where V is far above its least value), then Newton steps, keeping the smaller V
     grid = np.linspace(0, 1.1 * T, 16 * G)
     xg, _, Sg, rg = nominal(grid)
-    V = np.empty(len(x_end))
-    tau = np.empty(len(x_end))
-    for a in range(0, len(x_end), 64):
-        d = wrap(x_end[a:a + 64, None, :] - xg[None])
-        Vg = np.einsum("bgi,gij,bgj->bg", d, Sg, d) / rg[None]
-        best = np.argmin(Vg, axis=1)
-        tau[a:a + 64], V[a:a + 64] = grid[best], Vg[np.arange(len(best)), best]
+    scan = scan_kernel(tree.system)                 # compiled (None: numpy)
+    if scan is not None:
+        best, V = scan(x_end, xg, Sg, rg)
+        tau = grid[best]
+    else:
+        V = np.empty(len(x_end))
+        tau = np.empty(len(x_end))
+        for a in range(0, len(x_end), 64):
+            d = wrap(x_end[a:a + 64, None, :] - xg[None])
+            Vg = np.einsum("bgi,gij,bgj->bg", d, Sg, d) / rg[None]
+            best = np.argmin(Vg, axis=1)
+            tau[a:a + 64], V[a:a + 64] = grid[best], Vg[np.arange(len(best)), best]
     t_n = tau.copy()
     for _ in range(3):
         x0, xd, S, rho = nominal(t_n)

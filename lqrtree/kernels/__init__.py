@@ -9,7 +9,8 @@
   look up again (the verifiers' impact checks, entry by simulation's test rollouts);
 * ``collocation``: the Hermite-Simpson defects of a collocation segment with their Jacobian;
 * ``riccati``: TVLQR's Riccati sweep;
-* ``verifier``: the sampling verifier's level search.
+* ``verifier``: the sampling verifier's level search;
+* ``sets``: the scan of the limit cycle's sets over its times (``cycle.sets.in_cycle_set``).
 
 For the few states of a strike search, a verifier's rollout or a single loop, numpy's per-call
 overhead is nearly all of the time.  The kernels do one state at a time in the same arithmetic,
