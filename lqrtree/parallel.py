@@ -1,9 +1,14 @@
 """Where extensions run: in process, in local worker processes, or as Ray tasks.
 
-``--workers N`` maps each batch of N samples over N local processes (``--executor processes``) or
-N Ray tasks (``--executor ray``, on a local Ray or the cluster at ``--address``).  Results come
-back in sample order, so a build depends only on the seed and the number of workers, not on the
-executor.
+``--workers N`` runs the build's extensions in N local processes (``--executor processes``) or as
+Ray tasks (``--executor ray``, on a local Ray or the cluster at ``--address``).  The planner
+submits them one at a time (:meth:`Executor.submit`) and takes their results in its own order
+(:meth:`Executor.wait`, :meth:`Executor.result`), so a build depends only on the seed and the
+number of workers, not on the executor or on which result came back first.
+
+An argument that many tasks take — the tree's snapshot — is wrapped in :class:`Shared`: a local
+worker gets it once (its pickle is made once and sent to each worker that does not hold it yet;
+a worker keeps the last two), Ray gets it once (``ray.put``).
 
 Each worker's numerical thread pools (OpenBLAS, OpenMP, MKL) are pinned to one thread, and so are
 the building process's while it builds, with or without workers: the matrices are small, and a
@@ -12,9 +17,12 @@ fewer than N free cores; a one-process build on a busy machine does less work pe
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
+import itertools
 import os
+import pickle
 import socket
+import threading
+from collections import OrderedDict, deque
 
 #: environment variables read by the numerical libraries when they load
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
@@ -22,6 +30,36 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BL
 EXECUTORS = ("processes", "ray")
 #: how often a waiting parent looks at the stop condition [s]
 _POLL_S = 0.1
+#: shared values a local worker keeps (the newest; a task names one it was sent before)
+_WORKER_CACHE = 2
+_keys = itertools.count()
+
+
+class Shared:
+    """A task argument that many tasks take: sent to each worker once, not with every task.
+    Immutable once made (it may be pickled later, in another thread)."""
+
+    __slots__ = ("key", "value", "_payload")
+
+    def __init__(self, value):
+        self.key = next(_keys)
+        self.value = value
+        self._payload = None
+
+    def payload(self) -> bytes:
+        """The value's pickle, made once."""
+        if self._payload is None:
+            self._payload = pickle.dumps(self.value, protocol=pickle.HIGHEST_PROTOCOL)
+        return self._payload
+
+
+class _Ref:
+    """What a task carries to a local worker in place of a :class:`Shared` it holds."""
+
+    __slots__ = ("key",)
+
+    def __init__(self, key):
+        self.key = key
 
 
 def _single_thread_env() -> dict:
@@ -38,15 +76,42 @@ def _limit_threads():
     return threadpool_limits(limits=1)
 
 
+class _Call:
+    __slots__ = ("fn", "args")
+
+    def __init__(self, fn, args):
+        self.fn, self.args = fn, args
+
+
 class Executor:
-    """In process, its thread pools pinned until :meth:`close`."""
+    """In process, its thread pools pinned until :meth:`close`: a submitted task runs when its
+    result is asked for."""
 
     def __init__(self):
         self._limiter = _limit_threads()
 
+    def submit(self, fn, *args):
+        """Start ``fn(*args)`` (a :class:`Shared` argument stands for its value); returns a handle
+        for :meth:`wait` and :meth:`result`."""
+        return _Call(fn, [a.value if isinstance(a, Shared) else a for a in args])
+
+    def wait(self, handle, stop=None) -> bool:
+        """Wait for a submitted task: True once its result is in, False once ``stop()`` holds first."""
+        return True
+
+    def result(self, handle):
+        """The task's return value (its exception raised here), once :meth:`wait` said True."""
+        return handle.fn(*handle.args)
+
     def map(self, fn, arg_lists, stop=None):
         """``[fn(*a) for a in arg_lists]`` in order; None once ``stop()`` holds before all are back."""
-        return [fn(*a) for a in arg_lists]
+        handles = [self.submit(fn, *a) for a in arg_lists]
+        out = []
+        for h in handles:
+            if not self.wait(h, stop):
+                return None
+            out.append(self.result(h))
+        return out
 
     def close(self):
         if self._limiter is not None:
@@ -61,38 +126,189 @@ def _init_worker():
     _limit_threads()          # libraries a forkserver loaded before the variables were set
 
 
+def _serve(conn):
+    """A local worker: takes shared values and tasks from its pipe, sends each task's outcome
+    back; ends when the pipe closes or says None."""
+    _init_worker()
+    held = {}
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        if msg[0] == "put":
+            _, key, payload, drop = msg
+            for k in drop:
+                held.pop(k, None)
+            held[key] = pickle.loads(payload)
+            continue
+        _, ticket, fn, args = msg
+        try:
+            out = (ticket, True, fn(*[held[a.key] if isinstance(a, _Ref) else a for a in args]))
+        except Exception as exc:
+            out = (ticket, False, exc)
+        try:
+            conn.send(out)
+        except (OSError, ValueError):
+            return
+        except Exception as exc:      # an outcome that does not pickle
+            conn.send((ticket, False, RuntimeError(f"a worker's result could not be sent back: {exc!r}")))
+
+
+class _Worker:
+    __slots__ = ("proc", "conn", "ticket", "held")
+
+    def __init__(self, proc, conn):
+        self.proc, self.conn, self.ticket = proc, conn, None
+        self.held = OrderedDict()      #: keys of the shared values it holds, oldest first
+
+
 class _Processes(Executor):
+    """N worker processes (forkserver: none inherits a half-initialised solver from the parent).
+    A thread of the parent hands each waiting task to the first idle worker, with the shared
+    values it does not hold yet, and collects the results; so a worker that finishes takes the
+    next task while the parent does its own work."""
+
     def __init__(self, workers: int):
         import multiprocessing as mp
         # the forkserver (and through it every worker) starts with the parent's environment
         self._env = {v: os.environ.get(v) for v in THREAD_VARS}
         os.environ.update(_single_thread_env())
         super().__init__()
-        # forkserver: workers never inherit a half-initialised solver from the parent
-        self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver"),
-                                           initializer=_init_worker)
-        self._abandoned = []
+        ctx = mp.get_context("forkserver")
+        self._workers = []
+        for _ in range(workers):
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(theirs,), daemon=True)
+            proc.start()
+            theirs.close()
+            self._workers.append(_Worker(proc, mine))
+        self._wake_r, self._wake_w = ctx.Pipe(duplex=False)
+        self._cv = threading.Condition()
+        self._queue = deque()          #: (ticket, fn, args) not handed to a worker yet
+        self._done = {}                #: ticket -> (ok, value)
+        self._tickets = itertools.count()
+        self._closing = False
+        self._broken = None            #: why the pool cannot go on (a worker died)
+        self._thread = threading.Thread(target=self._dispatch, name="lqrtree-workers", daemon=True)
+        self._thread.start()
 
-    def map(self, fn, arg_lists, stop=None):
-        futs = [self.pool.submit(fn, *a) for a in arg_lists]
-        self._abandoned = futs           # until all are back (a second Ctrl-C raises in between)
-        pending = set(futs)
-        while pending:
-            _, pending = cf.wait(pending, timeout=_POLL_S)
-            if pending and stop is not None and stop():
-                return None
-        self._abandoned = []
-        return [f.result() for f in futs]
+    def submit(self, fn, *args):
+        with self._cv:
+            if self._broken is not None:
+                raise RuntimeError(self._broken)
+            ticket = next(self._tickets)
+            self._queue.append((ticket, fn, args))
+        self._wake_w.send_bytes(b"")
+        return ticket
+
+    def wait(self, handle, stop=None) -> bool:
+        with self._cv:
+            while handle not in self._done and self._broken is None:
+                if stop is not None and stop():
+                    return False
+                self._cv.wait(_POLL_S)
+            return True
+
+    def result(self, handle):
+        with self._cv:
+            if handle not in self._done:
+                raise RuntimeError(self._broken or "result asked for before the task ended")
+            ok, value = self._done.pop(handle)
+        if not ok:
+            raise value
+        return value
+
+    # ---- the dispatching thread --------------------------------------------------------------
+    def _send(self, w: _Worker, ticket, fn, args):
+        wire = []
+        for a in args:
+            if isinstance(a, Shared):
+                if a.key not in w.held:
+                    drop = []
+                    while len(w.held) >= _WORKER_CACHE:
+                        drop.append(w.held.popitem(last=False)[0])
+                    w.conn.send(("put", a.key, a.payload(), drop))
+                    w.held[a.key] = True
+                wire.append(_Ref(a.key))
+            else:
+                wire.append(a)
+        w.conn.send(("task", ticket, fn, wire))
+
+    def _dispatch(self):
+        from multiprocessing.connection import wait
+        try:
+            while True:
+                with self._cv:
+                    if self._closing:
+                        return
+                    idle = [w for w in self._workers if w.ticket is None]
+                    jobs = []
+                    while idle and self._queue:
+                        w = idle.pop(0)
+                        job = self._queue.popleft()
+                        w.ticket = job[0]
+                        jobs.append((w, job))
+                for w, (ticket, fn, args) in jobs:
+                    try:
+                        self._send(w, ticket, fn, args)
+                    except Exception as exc:       # e.g. an argument that does not pickle
+                        if isinstance(exc, OSError):
+                            raise
+                        w.ticket = None
+                        with self._cv:
+                            self._done[ticket] = (False, exc)
+                            self._cv.notify_all()
+                busy = [w for w in self._workers if w.ticket is not None]
+                ready = wait([self._wake_r] + [w.conn for w in busy])
+                for c in ready:
+                    if c is self._wake_r:
+                        c.recv_bytes()
+                        continue
+                    w = next(w for w in busy if w.conn is c)
+                    try:
+                        ticket, ok, value = c.recv()
+                    except (EOFError, OSError):
+                        w.proc.join(1.0)
+                        raise RuntimeError(f"a worker process ended unexpectedly (exit code "
+                                           f"{w.proc.exitcode})") from None
+                    with self._cv:
+                        w.ticket = None
+                        self._done[ticket] = (ok, value)
+                        self._cv.notify_all()
+        except Exception as exc:
+            with self._cv:
+                self._broken = str(exc) if isinstance(exc, RuntimeError) else f"worker pool failed: {exc!r}"
+                self._cv.notify_all()
 
     def close(self):
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        if any(not f.done() for f in self._abandoned):
-            # an interrupted build does not wait for its workers' solves: their results are
-            # discarded anyway (ProcessPoolExecutor has no public way to end them)
-            procs = getattr(self.pool, "_processes", None) or {}
-            for p in list(procs.values()):
-                p.terminate()
-        self.pool.shutdown(wait=True)
+        with self._cv:
+            self._closing = True
+        try:
+            self._wake_w.send_bytes(b"")
+        except OSError:
+            pass
+        self._thread.join()
+        for w in self._workers:
+            if w.ticket is not None or self._broken is not None:
+                # an interrupted build does not wait for its workers' solves: their results
+                # are discarded anyway
+                w.proc.terminate()
+            else:
+                try:
+                    w.conn.send(None)
+                except OSError:
+                    w.proc.terminate()
+        for w in self._workers:
+            w.proc.join(10.0)
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join()
+            w.conn.close()
+        self._wake_r.close()
+        self._wake_w.close()
         super().close()
         for v, old in self._env.items():
             if old is None:
@@ -114,6 +330,8 @@ def _reachable(address: str, timeout_s: float = 10.0) -> None:
 
 
 class _Ray(Executor):
+    """Ray tasks of one CPU each; a :class:`Shared` argument is put in the object store once."""
+
     def __init__(self, workers: int, address: str | None):
         try:
             import ray
@@ -136,23 +354,44 @@ class _Ray(Executor):
                                    f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
         super().__init__()
         self._remote = {}
-        self._abandoned = []
+        self._put = OrderedDict()      #: Shared key -> object ref, the newest few
+        self._outstanding = set()      #: refs submitted and not yet taken
 
-    def map(self, fn, arg_lists, stop=None):
-        r = self._remote.setdefault(fn, self.ray.remote(num_cpus=1)(fn))
-        refs = [r.remote(*a) for a in arg_lists]
-        self._abandoned = refs
-        pending = list(refs)
-        while pending:
-            _, pending = self.ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
-            if pending and stop is not None and stop():
-                return None
-        self._abandoned = []
-        return self.ray.get(refs)
+    def _arg(self, a):
+        if not isinstance(a, Shared):
+            return a
+        ref = self._put.get(a.key)
+        if ref is None:
+            ref = self._put[a.key] = self.ray.put(a.value)
+            while len(self._put) > _WORKER_CACHE:     # tasks hold their own references
+                self._put.popitem(last=False)
+        return ref
+
+    def submit(self, fn, *args):
+        r = self._remote.get(fn)
+        if r is None:
+            r = self._remote[fn] = self.ray.remote(num_cpus=1)(fn)
+        ref = r.remote(*[self._arg(a) for a in args])
+        self._outstanding.add(ref)
+        return ref
+
+    def wait(self, handle, stop=None) -> bool:
+        while True:
+            ready, _ = self.ray.wait([handle], num_returns=1, timeout=_POLL_S)
+            if ready:
+                return True
+            if stop is not None and stop():
+                return False
+
+    def result(self, handle):
+        self._outstanding.discard(handle)
+        return self.ray.get(handle)
 
     def close(self):
-        for ref in self._abandoned:
+        for ref in self._outstanding:
             self.ray.cancel(ref, force=True)
+        self._outstanding.clear()
+        self._put.clear()
         if self._owner:
             self.ray.shutdown()
         super().close()
