@@ -14,7 +14,10 @@ import json
 import os
 
 FORMAT = "lqrtree-checkpoint"
-FORMAT_VERSION = 1
+#: 2: the state names the draws in flight at the checkpoint, made again on resume
+#: (:class:`lqrtree.planner.BuildState`); a version-1 state is one with none
+FORMAT_VERSION = 2
+_READS = (1, 2)
 CHECKPOINT = "checkpoint.json"
 TREE = "tree.npz"
 PENDING = ".tree.pending.npz"
@@ -84,9 +87,9 @@ def read_checkpoint(out: str, system, opts):
             record = json.load(fh)
         if record.get("format") != FORMAT:
             raise ValueError("not an lqrtree checkpoint")
-        if record.get("format_version") != FORMAT_VERSION:
+        if record.get("format_version") not in _READS:
             raise ValueError(f"format version {record.get('format_version')}, this lqrtree reads "
-                             f"{FORMAT_VERSION}")
+                             f"{' and '.join(map(str, _READS))}")
         state = BuildState.from_json(record["state"])
         sha, stored_sys, stored_opts = record["tree_sha256"], record["system"], record["options"]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:

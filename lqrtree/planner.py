@@ -2,9 +2,10 @@
 collocation, stabilise by TVLQR with the parent's funnel as final cost, verify, add; stop after
 MAXITER consecutive samples that were covered or failed.
 
-Each extension is a pure function of (tree snapshot, sample, seed) — :func:`extend` — so that a
-batch of them can be mapped over worker processes; the results are then added in sample order,
-which keeps a build reproducible for a given seed and number of workers.
+Each extension is a pure function of (tree snapshot, sample, seed) — :func:`extend` — so that
+several can run at once in worker processes; :func:`build` keeps a sliding window of them in
+flight, draws and commits them in one order that no timing changes, and so keeps a build
+reproducible for a given seed and number of workers.
 
 When to stop is a value passed in (:class:`lqrtree.stopping.StopCondition`), handed to every
 extension and from there to every solve, in a worker or not; what a build needs besides its tree to
@@ -16,7 +17,7 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field, asdict, fields
+from dataclasses import dataclass, field, asdict, fields, replace
 from enum import Enum
 
 import numpy as np
@@ -87,6 +88,10 @@ class BuildOptions:
     #: (its parent's funnel slice, Reist & Tedrake's test) or "goal" (the evaluation's success
     #: test, following the branch's chain to the gait: lqrtree.funnels.rollout)
     walker_rollouts: str = "parent"
+    #: with two workers or more: W, how far behind the draws the commits may be (extension k is
+    #: drawn against the tree holding the results of extensions < k - W, so W + 1 are in flight);
+    #: None: 2 (workers - 1).  One worker: always 0 (see :func:`build`)
+    window: int | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -297,7 +302,7 @@ def snapshot(tree: Tree, with_tree: bool = False):
     if not tree.system.hybrid:
         return snap
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
-    links = TreeLinks(tree if with_tree else None,
+    links = TreeLinks(tree.copy() if with_tree else None,      # a copy: the build's tree grows on
                       fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho,
                       np.array([p.next_piece for p in tree.pieces]),
                       np.array([p.next_index for p in tree.pieces]),
@@ -478,31 +483,30 @@ class BuildReport:
 
 @dataclass
 class BuildState:
-    """What a build needs besides its tree to go on exactly where it stopped: the sampler's random
-    state, the run of consecutive covered-or-failed samples, the report's counters and (tree
-    falsification) the drawn samples not yet used.  Taken between batches, so that a build
-    resumed from it draws the same samples with the same seeds as one that never stopped.
-    JSON-able: it is written beside tree.npz with every checkpoint."""
+    """What a build needs besides its tree to go on exactly where it stopped, taken at a commit
+    (see :func:`build`): the sampler's random state, the run of consecutive covered-or-failed
+    samples, the report's counters and (tree falsification) the drawn samples not yet used, all
+    as they were before the first draw not committed; and, per draw beyond the last commit (in
+    flight when the state was taken), what a resume needs to make it again as it was first made:
+    how many pieces the tree had then, and the streak's bound then.  A resumed build makes those
+    draws again from the saved random state, so it draws the same samples with the same seeds
+    against the same trees as one that never stopped.  JSON-able: it is written beside tree.npz
+    with every checkpoint; the tree written with it holds no effect of the draws beyond its
+    commit (their exclusions are taken back)."""
 
     rng_state: dict
     streak: int
     report: dict
     queue: list = field(default_factory=list)    #: [x, held, reached] per drawn sample
+    replay: list = field(default_factory=list)   #: [pieces, bound] per draw beyond the last commit
 
     def to_json(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict) -> "BuildState":
-        return cls(d["rng_state"], int(d["streak"]), dict(d["report"]), list(d.get("queue", [])))
-
-
-#: the report's counters of drawn samples (what a cut-short batch takes back)
-_COUNTS = ("samples", "samples_inside", "samples_failed", "samples_falsified", "samples_recovered")
-
-
-def _counts(rep: BuildReport) -> dict:
-    return {**{k: getattr(rep, k) for k in _COUNTS}, "failure_reasons": dict(rep.failure_reasons)}
+        return cls(d["rng_state"], int(d["streak"]), dict(d["report"]), list(d.get("queue", [])),
+                   [[int(n), int(b)] for n, b in d.get("replay", [])])
 
 
 def _report_from(d: dict) -> BuildReport:
@@ -512,25 +516,68 @@ def _report_from(d: dict) -> BuildReport:
     return rep
 
 
+def window(opts: BuildOptions) -> int:
+    """W, how far behind the draws the commits may be: extension k is drawn once the results of
+    extensions < k − W are committed (:func:`build`).  0 with one worker: every sample sees every
+    commit before it."""
+    if opts.workers <= 1:
+        return 0
+    w = 2 * (opts.workers - 1) if opts.window is None else int(opts.window)
+    if w < 0:
+        raise ValueError(f"window must be >= 0, got {opts.window}")
+    return w
+
+
 def build(system: System | str, opts: BuildOptions | None = None, *, progress=None,
           checkpoint=None, checkpoint_every_s: float = 30.0, goal: Tree | None = None,
           resume: tuple[Tree, BuildState] | None = None, stop: StopCondition | None = None,
           executor: str | None = None, address: str | None = None) -> tuple[Tree, BuildReport]:
-    """Grow a tree (Alg. 2).  ``progress(report, streak, max_iter)`` is called after each batch;
-    ``checkpoint(tree, report, state)`` now and then and at the end, with the
-    :class:`BuildState` to resume from.  Ctrl-C stops cleanly: the partial tree and its report
-    are returned with ``interrupted=True``.  ``goal``: a tree holding only the goal, as
+    """Grow a tree (Alg. 2).  ``progress(report, streak, max_iter)`` is called after each commit
+    of an extension; ``checkpoint(tree, report, state)`` now and then (after a commit) and at the
+    end, with the :class:`BuildState` to resume from.  Ctrl-C stops cleanly: the partial tree and
+    its report are returned with ``interrupted=True``.  ``goal``: a tree holding only the goal, as
     :func:`goal_tree` makes it, to grow from instead of making one (a walker's goal takes about
     two minutes).  ``resume``: a checkpoint's (tree, state) to go on from.  ``stop``: when to
     end (default: ``opts.time_limit_s`` from now, or the first Ctrl-C); on a resumed build the
     time limit counts from the resume, and the report's ``wall_time_s`` adds up all runs.
-    ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`)."""
+    ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`).
+
+    The draws and the commits form one sequence that no timing changes (a sliding window of
+    W = :func:`window` extensions):
+
+    * The samples are drawn in order, each one's skip test (``tree.contains``, entry by
+      simulation, or the falsification queue's verdict) made against the tree as it stands when
+      it is drawn.  A sample to connect is an *extension*, numbered k = 0, 1, … in draw order;
+      the covered samples drawn before it go with it (an *entry*).
+    * The parent draws entries while fewer than W + 1 extensions are uncommitted, then commits
+      the oldest entry — waiting for its extension's result, which may come back before or after
+      the others' — and draws again.  So extension k's entry is drawn, and its tree snapshot
+      taken, right after extension k − W − 1 is committed: against the tree holding the results
+      of exactly the extensions < k − W.  Results are committed strictly in draw order (one that
+      comes back early waits in the pool), by the rule of :meth:`_Run.commit`: a successful
+      branch whose sample a funnel now holds counts as inside, not added.
+    * The report's counters and the streak of consecutive covered-or-failed samples count a
+      sample when it is committed.  The draws stop, until a commit says more, while the streak
+      would reach MAXITER if every uncommitted sample failed, once ``max_samples`` are drawn, and
+      once the tree has ``max_nodes``; the build ends at the first commit that reaches MAXITER or
+      ``max_nodes``, or when nothing is left to draw or commit.
+    * Tree falsification: a sample is excluded from the funnels that hold it when it is drawn
+      (before its snapshot), and the queue is refilled, against the tree as it stands then, when
+      an entry starts on an empty one; an entry ends when the queue runs out.
+
+    With one worker (W = 0) each entry is drawn after the previous one is committed: the tree
+    of a batch of one, as before.  A checkpoint is taken after a commit; the draws beyond it are
+    made again on resume (:class:`BuildState`).  A stop (time limit, Ctrl-C) discards what was
+    not committed: the results in flight, their draws (their exclusions taken back) and their
+    counts."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
     get_verifier(opts.verifier)          # an unknown name is an error before any work
+    lag = window(opts)
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
     run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
+    run.stop = stop
     run.tree.meta = {**run.tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
     if run.falsify:
         run.tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
@@ -543,25 +590,23 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     pool = make_executor(opts.workers, executor, address)
     previous = _catch_sigint(stop)
     try:
-        while run.going(stop):
-            if run.falsify and not run.queue:
-                run.refill()
-            # where a cut-short batch takes the build back to, so that a resume draws it again
-            # (the exclusions it made are made again, to no further effect)
-            mark = run.mark()
-            batch = run.draw()
-            if not batch:
-                continue
-            snap = snapshot(run.tree, with_tree=_to_goal(sys, opts))
-            links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
-            results = pool.map(extend, [(sys, *snap[:4], x_s, sd, opts, links, stop) for x_s, sd in batch],
-                               stop=stop)
-            if results is None or stop():
-                run.rewind(mark)         # interrupted or out of time: a cut-short batch does not count
+        run.redraw(pool)
+        while True:
+            run.fill(pool, lag)
+            if not run.pending:
                 break
-            run.add(batch, results)
-            if progress is not None:
+            entry, ext = run.pending[0], None
+            if entry.x_s is not None:
+                if not pool.wait(entry.handle, stop):
+                    break                # interrupted or out of time: what is in flight does not count
+                ext = pool.result(entry.handle)
+                if stop():
+                    break
+            run.commit(ext)
+            if progress is not None and ext is not None:
                 progress(run.rep, run.streak, opts.max_iter)
+            if run.streak >= opts.max_iter or run.tree.n_nodes >= opts.max_nodes:
+                break
             if checkpoint is not None and time.perf_counter() - last_ck > checkpoint_every_s:
                 run.save(checkpoint)
                 last_ck = time.perf_counter()
@@ -572,6 +617,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
         pool.close()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
+    run.discard()
     if stop.interrupted:
         run.rep.interrupted = True
         run.rep.converged = False
@@ -586,7 +632,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
 
 def _catch_sigint(stop: StopCondition):
     """In the main thread, the first Ctrl-C sets ``stop``'s interrupt (the build ends after the
-    batch) and a second one stops right now; returns the handler it replaced (None: none set)."""
+    commit under way) and a second one stops right now; returns the handler it replaced (None:
+    none set)."""
     if threading.current_thread() is not threading.main_thread() or stop.interrupt is None:
         return None
 
@@ -597,11 +644,39 @@ def _catch_sigint(stop: StopCondition):
     return signal.signal(signal.SIGINT, on_sigint)
 
 
+def _extension(ctx: tuple, x_s: np.ndarray, seed) -> Extension:
+    """One extension task: ``ctx`` is what every task of one tree version shares (the system, the
+    snapshot, the options, the links, the stop condition), sent to each worker once."""
+    sys, x0, S, rho, rows, opts, links, stop = ctx
+    return extend(sys, x0, S, rho, rows, x_s, seed, opts, links, stop)
+
+
+@dataclass
+class _Entry:
+    """The samples of one draw step: the covered ones drawn before the next sample to connect,
+    then that sample (``x_s``; None when the step ended before one, see :func:`build`)."""
+
+    before: tuple                #: (random state, falsification queue) before its first draw
+    n_pieces: int                #: the tree's pieces when it was drawn (a resume draws it on those)
+    bound: int                   #: the streak's bound when it was drawn
+    covered: list = field(default_factory=list)   #: "inside" or "recovered" per covered sample
+    x_s: np.ndarray | None = None
+    seed: list | None = None
+    falsified: bool = False      #: held by a funnel whose rollout missed the goal
+    #: (piece, index, level before) of each funnel row its exclusion shrank
+    undo: list = field(default_factory=list)
+    handle: object = None        #: the executor's handle of its extension
+
+    @property
+    def samples(self) -> int:
+        return len(self.covered) + (self.x_s is not None)
+
+
 @dataclass
 class _Run:
     """A build under way: its tree, report, sampler and the run of consecutive covered-or-failed
-    samples (what :class:`BuildState` saves), and (tree falsification) the drawn samples with
-    their rollouts' verdicts not yet used."""
+    samples (what :class:`BuildState` saves), (tree falsification) the drawn samples with their
+    rollouts' verdicts not yet used, and the entries drawn and not yet committed."""
 
     sys: System
     opts: BuildOptions
@@ -611,11 +686,19 @@ class _Run:
     streak: int
     queue: deque
     t_start: float
+    #: draws beyond the resumed checkpoint's last commit, to make again ([pieces, bound] each)
+    replay: list = field(default_factory=list)
     #: the policy that :meth:`_recovered` asks, kept while the tree's flat arrays are the same
     entry_policy: object = None
+    stop: StopCondition = NEVER
 
     def __post_init__(self):
         self.falsify = _falsifies(self.sys, self.opts)
+        self.pending = deque()           #: entries drawn, not committed, in draw order
+        self.drawn = self.rep.samples    #: samples drawn, committed or not
+        self.bound = self.streak         #: the streak if every uncommitted sample failed
+        self.version = 0                 #: counts the tree's changes (the snapshot's key)
+        self._snap = None                #: (version, the shared snapshot of the tree then)
 
     @classmethod
     def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None) -> "_Run":
@@ -635,101 +718,184 @@ class _Run:
         rep = _report_from(state.report)
         rng.bit_generator.state = state.rng_state
         queue = deque((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
-        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, time.perf_counter() - rep.wall_time_s)
+        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, time.perf_counter() - rep.wall_time_s,
+                   replay=[list(r) for r in state.replay])
 
-    def going(self, stop: StopCondition) -> bool:
-        o = self.opts
-        return (self.streak < o.max_iter and self.rep.samples < o.max_samples
-                and self.tree.n_nodes < o.max_nodes and not stop())
+    # ---- checkpoints --------------------------------------------------------------------------
+    def committed_tree(self) -> Tree:
+        """The tree without the effects of the entries not committed (their exclusions)."""
+        undo = [u for e in self.pending for u in e.undo]
+        if not undo:
+            return self.tree
+        tree = self.tree.copy()
+        for piece, index, level in reversed(undo):
+            tree.pieces[piece].rho[index] = level
+        return tree
+
+    def state(self) -> BuildState:
+        if self.pending:
+            rng_state, queue = self.pending[0].before
+        else:
+            rng_state, queue = self.rng.bit_generator.state, list(self.queue)
+        return BuildState(rng_state, self.streak, self.rep.to_json(),
+                          [[x.tolist(), bool(h), bool(r)] for x, h, r in queue],
+                          [[e.n_pieces, e.bound] for e in self.pending])
 
     def save(self, checkpoint) -> None:
         _finish(self.rep, self.t_start)
         self.tree.meta["build_report"] = self.rep.to_json()
-        state = BuildState(self.rng.bit_generator.state, self.streak, self.rep.to_json(),
-                           [[x.tolist(), bool(h), bool(r)] for x, h, r in self.queue])
-        checkpoint(self.tree, self.rep, state)
+        checkpoint(self.committed_tree(), self.rep, self.state())
 
-    def refill(self) -> None:
+    def discard(self) -> None:
+        """Take back the entries not committed: the sampler's and the queue's state before them,
+        their exclusions."""
+        if not self.pending:
+            return
+        self.tree = self.committed_tree()
+        rng_state, queue = self.pending[0].before
+        self.rng.bit_generator.state = rng_state
+        self.queue = deque(queue)
+        self.pending.clear()
+        self.drawn, self.bound = self.rep.samples, self.streak
+        self.version += 1
+
+    # ---- drawing ------------------------------------------------------------------------------
+    def refill(self, tree: Tree) -> None:
         t = time.perf_counter()
-        self.queue.extend(_falsification_block(self.tree, self.sys, self.rng, self.opts.falsify_block))
+        self.queue.extend(_falsification_block(tree, self.sys, self.rng, self.opts.falsify_block))
         self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
 
-    def mark(self):
-        return self.rng.bit_generator.state, self.streak, _counts(self.rep), list(self.queue)
-
-    def rewind(self, mark) -> None:
-        self.rng.bit_generator.state, self.streak, counts, pending = mark
-        for k, v in counts.items():
-            setattr(self.rep, k, v)
-        self.queue.clear()
-        self.queue.extend(pending)
-
-    def _recovered(self, x_s: np.ndarray) -> bool:
+    def _recovered(self, tree: Tree, x_s: np.ndarray) -> bool:
         """Whether entry by simulation finds a chain of the tree that walks x_s into the goal."""
         from .entry import choose
         from .policy import BatchPolicy
         t = time.perf_counter()
         pol = self.entry_policy
-        if pol is None or pol.fl is not self.tree.flat():
-            pol = self.entry_policy = BatchPolicy(self.tree, entry=True)
+        if pol is None or pol.fl is not tree.flat():
+            pol = self.entry_policy = BatchPolicy(tree, entry=True)
         pol.reset(1)
         found = bool(choose(pol, x_s[None], 0.0, pol.entry_options)[1][0])
         self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
         return found
 
-    def _covered(self, recovered: bool = False) -> bool:
-        """Count a covered sample; True once the run of them ends the build."""
-        if recovered:
-            self.rep.samples_recovered += 1
-        else:
-            self.rep.samples_inside += 1
-        self.streak += 1
-        return self.streak >= self.opts.max_iter
+    def _exclude(self, tree: Tree, x_s: np.ndarray) -> list:
+        """Exclude x_s from the funnels that hold it; returns how to take that back."""
+        fl = tree.flat()
+        undo = [(int(fl.piece[r]), int(fl.index[r]), float(fl.rho[r])) for r in tree.containing(x_s)]
+        tree.exclude(x_s, self.opts.verifier_options.shrink)
+        self.version += 1
+        return undo
 
-    def draw(self) -> list:
-        """Up to ``workers`` samples to connect, with their extension seeds: drawn from the
-        sampling region and skipped when covered, or (tree falsification) taken from the queue,
-        the held ones that the tree took to the goal counted as covered and the others excluded
-        from the funnels that held them."""
-        opts, rep, batch = self.opts, self.rep, []
-        while len(batch) < opts.workers and rep.samples < opts.max_samples:
+    def draw(self, tree: Tree, bound: int) -> _Entry:
+        """One entry drawn against ``tree``: samples from the sampling region, skipped when covered,
+        or (tree falsification) taken from the queue, the held ones that the tree took to the goal
+        counted as covered and the others excluded from the funnels that held them; up to the first
+        sample to connect, with its extension seed.  It ends before one once ``bound`` (the streak
+        if every uncommitted sample failed) reaches MAXITER, or ``max_samples`` are drawn, or
+        (tree falsification) the queue runs out."""
+        opts, rng = self.opts, self.rng
+        e = _Entry((rng.bit_generator.state, list(self.queue)), len(tree.pieces), bound)
+        if self.falsify and not self.queue:
+            self.refill(tree)
+        while self.drawn < opts.max_samples:
             if self.falsify:
                 if not self.queue:
                     break
                 x_s, held, reached = self.queue.popleft()
-                rep.samples += 1
-                if held and reached:
-                    if self._covered():
-                        break
-                    continue
-                if held:
-                    rep.samples_falsified += 1
-                    self.tree.exclude(x_s, opts.verifier_options.shrink)
-                batch.append((x_s, [opts.seed, rep.samples]))
-                continue
-            x_s = self.sys.sample_states(self.sys.sample_region, self.rng)
-            rep.samples += 1
-            if opts.skip_covered and self.tree.contains(x_s):
-                if self._covered():
-                    break
-                continue
-            if opts.skip_recovered and self._recovered(x_s):
-                if self._covered(recovered=True):
-                    break
-                continue
-            batch.append((x_s, [opts.seed, rep.samples]))
-        return batch
+                self.drawn += 1
+                kind = "inside" if held and reached else None
+                if held and not reached:
+                    e.falsified = True
+                    e.undo = self._exclude(tree, x_s)
+            else:
+                x_s = self.sys.sample_states(self.sys.sample_region, rng)
+                self.drawn += 1
+                kind = None
+                if opts.skip_covered and tree.contains(x_s):
+                    kind = "inside"
+                elif opts.skip_recovered and self._recovered(tree, x_s):
+                    kind = "recovered"
+            if kind is None:
+                e.x_s, e.seed = x_s, [opts.seed, self.drawn]
+                break
+            e.covered.append(kind)
+            bound += 1
+            if bound >= opts.max_iter:
+                break
+        return e
 
-    def add(self, batch: list, results: list) -> None:
-        """The batch's extensions in sample order: branches added, failures counted."""
+    def _shared(self, tree: Tree):
+        """The snapshot every extension drawn against ``tree`` takes, made once per tree version."""
+        from .parallel import Shared
+        if tree is self.tree and self._snap is not None and self._snap[0] == self.version:
+            return self._snap[1]
+        snap = snapshot(tree, with_tree=_to_goal(self.sys, self.opts))
+        links = snap[4] if len(snap) > 4 else None     # only walkers' snapshots carry links
+        shared = Shared((self.sys, *snap[:4], self.opts, links, self.stop))
+        if tree is self.tree:
+            self._snap = (self.version, shared)
+        return shared
+
+    def _push(self, pool, tree: Tree, e: _Entry) -> None:
+        self.pending.append(e)
+        if e.x_s is not None:
+            e.handle = pool.submit(_extension, self._shared(tree), e.x_s, e.seed)
+
+    def fill(self, pool, lag: int) -> None:
+        """Draw entries, and submit their extensions, while fewer than ``lag + 1`` extensions are
+        uncommitted and the build may draw (see :func:`build`)."""
+        opts = self.opts
+        while (sum(e.x_s is not None for e in self.pending) <= lag and self.drawn < opts.max_samples
+               and self.bound < opts.max_iter and self.tree.n_nodes < opts.max_nodes and not self.stop()):
+            e = self.draw(self.tree, self.bound)
+            self.bound += e.samples
+            self._push(pool, self.tree, e)
+
+    def redraw(self, pool) -> None:
+        """A resumed build's draws that were in flight at its checkpoint, made again as they were
+        first made: each against the tree's first pieces as they were then (the checkpoint's tree
+        holds none of these draws' exclusions), with the streak's bound it had then."""
+        if not self.replay:
+            return
+        excluded = False
+        for n, bound in self.replay:
+            # the tree as it stood then (a commit only ever adds pieces at the end), sharing them
+            t = self.tree
+            view = Tree(t.system, t.pieces[:n], t.meta, t.core, t.transverse)
+            e = self.draw(view, bound)
+            excluded |= bool(e.undo)
+            self._push(pool, view, e)
+        if excluded:
+            # the exclusions changed pieces the tree shares with the views: a fresh flat view
+            self.tree = replace(self.tree)
+            self.version += 1
+        self.replay = []
+        self.bound = self.streak + sum(e.samples for e in self.pending)
+
+    # ---- committing ---------------------------------------------------------------------------
+    def commit(self, ext: Extension | None) -> None:
+        """The oldest entry, with its extension's result: its covered samples counted, its branch
+        added (a branch planned against an older snapshot is still valid: the tree only grows) or
+        its failure counted."""
+        e = self.pending.popleft()
         opts, rep, tree = self.opts, self.rep, self.tree
-        for (x_s, _), ext in zip(batch, results):
+        for kind in e.covered:
+            rep.samples += 1
+            if kind == "recovered":
+                rep.samples_recovered += 1
+            else:
+                rep.samples_inside += 1
+            self.streak += 1
+        if e.x_s is not None:
+            rep.samples += 1
+            if e.falsified:
+                rep.samples_falsified += 1
             for k, v in ext.timings.items():
                 rep.time_breakdown_s[k] += v
-            # a branch planned against the snapshot is still valid: the tree only grows
-            if ext.success and (self.falsify or not (opts.skip_covered and tree.contains(x_s))):
+            if ext.success and (self.falsify or not (opts.skip_covered and tree.contains(e.x_s))):
                 tree.add_node(ext.sols, ext.rhos, ext.parent_row,
                               impacts=[True] * (len(ext.sols) - 1))
+                self.version += 1
                 self.streak = 0
             elif ext.success:
                 rep.samples_inside += 1
@@ -740,6 +906,7 @@ class _Run:
                 rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
                 self.streak += 1
         rep.nodes = tree.n_nodes
+        self.bound = self.streak + sum(p.samples for p in self.pending)
 
 
 def _falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int):
