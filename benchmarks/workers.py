@@ -2,14 +2,15 @@
 
 Each system's goal is made once (kept in out/bench) and handed to every build, so the fixed time
 is all sampling and extension; the builds are otherwise the system's defaults with a time limit.
-With N workers each batch holds N samples that need an extension (covered ones are drawn in the
-parent), so the rate should scale with the free cores.  Other work on the machine disturbs the
+With N workers up to W + 1 extensions are in flight (W = BuildOptions.window, by default
+2 (N - 1); ``--window`` sets it), a worker that finishes takes the next one at once, and covered
+samples are drawn in the parent, so the rate should scale with the free cores.  Other work on the machine disturbs the
 figures: run it on an idle machine, or say what else ran; the cores each build used (CPU time of
 the parent and its workers over wall time) show whether the workers found free cores.  Samples
 per second also depend on the tree each build grew (covered samples cost little), so extension
 attempts per second are printed beside them.
 
-    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait]
+    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait] [--window W]
 """
 import argparse
 import os
@@ -22,7 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import git_rev, machine, write_json  # noqa: E402
 
-from lqrtree.planner import build, goal_tree  # noqa: E402
+from lqrtree.planner import build, goal_tree, window  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
 from lqrtree.defaults import build_options
@@ -96,6 +97,8 @@ def main():
     ap.add_argument("--systems", nargs="+", default=["cart-pole", "compass-gait"])
     ap.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--window", type=int, default=None,
+                    help="BuildOptions.window of the builds with two workers or more (default: its default)")
     ap.add_argument("--json", default="workers.json", help="file name under benchmarks/results")
     a = ap.parse_args()
     if not a.seconds > 0:
@@ -108,18 +111,20 @@ def main():
               "(not counted)", flush=True)
         first = None
         for w in a.workers:
-            opts = build_options(sys_, seed=a.seed, workers=w, time_limit_s=a.seconds)
+            opts = build_options(sys_, seed=a.seed, workers=w, time_limit_s=a.seconds,
+                                 window=a.window if w > 1 else None)
             with CpuMeter() as meter:
                 _, rep = build(sys_, opts, goal=goal)
             cores = meter.cpu_s / rep.wall_time_s
             rate = rep.samples / rep.wall_time_s
             ext_rate = (rep.samples - rep.samples_inside) / rep.wall_time_s
             first = first or rate
-            rows.append({"system": name, "workers": w, "seconds": rep.wall_time_s, "samples": rep.samples,
+            rows.append({"system": name, "workers": w, "window": window(opts), "seconds": rep.wall_time_s,
+                         "samples": rep.samples,
                          "nodes": rep.nodes, "samples_failed": rep.samples_failed,
                          "converged": rep.converged, "samples_per_s": rate, "speedup": rate / first,
                          "extensions_per_s": ext_rate, "cores_used": cores})
-            print(f"{name:13s} workers {w}: {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
+            print(f"{name:13s} workers {w} (window {window(opts)}): {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
                   f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker); "
                   f"{ext_rate:.3f} extensions/s; {cores:.2f} cores used"
                   f"{'; converged' if rep.converged else ''}", flush=True)
