@@ -3,7 +3,7 @@
 Each system's goal is made once (kept in out/bench) and handed to every build, so the fixed time
 is all sampling and extension; the builds are otherwise the system's defaults with a time limit.
 With N workers up to W + 1 extensions are in flight (W = BuildOptions.window, by default
-2 (N - 1); ``--window`` sets it), a worker that finishes takes the next one at once, and covered
+4 (N - 1); ``--window`` sets it), a worker that finishes takes the next one at once, and covered
 samples are drawn in the parent, so the rate should scale with the free cores.  Other work on the machine disturbs the
 figures: run it on an idle machine, or say what else ran; the cores each build used (CPU time of
 the parent and its workers over wall time) show whether the workers found free cores.  Samples

@@ -90,7 +90,7 @@ class BuildOptions:
     walker_rollouts: str = "parent"
     #: with two workers or more: W, how far behind the draws the commits may be (extension k is
     #: drawn against the tree holding the results of extensions < k - W, so W + 1 are in flight);
-    #: None: 2 (workers - 1).  One worker: always 0 (see :func:`build`)
+    #: None: 4 (workers - 1).  One worker: always 0 (see :func:`build`)
     window: int | None = None
 
     def to_json(self) -> dict:
@@ -522,7 +522,7 @@ def window(opts: BuildOptions) -> int:
     commit before it."""
     if opts.workers <= 1:
         return 0
-    w = 2 * (opts.workers - 1) if opts.window is None else int(opts.window)
+    w = 4 * (opts.workers - 1) if opts.window is None else int(opts.window)
     if w < 0:
         raise ValueError(f"window must be >= 0, got {opts.window}")
     return w
