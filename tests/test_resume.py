@@ -31,18 +31,31 @@ def _one_line_error(res, needle):
     assert lines[0].startswith("error: --resume: ") and needle in lines[0], lines[0]
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
+def _whole(tmp_path_factory, args):
     out = tmp_path_factory.mktemp("whole")
-    res = _run(ARGS + ["--out", str(out)])
+    res = _run(args + ["--out", str(out)])
     assert res.returncode == 0, res.stderr
     return out
 
 
-def test_killed_and_resumed_build_equals_the_uninterrupted_one(uninterrupted, tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    return _whole(tmp_path_factory, ARGS)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_two(tmp_path_factory):
+    """Two workers: a window of extensions in flight at every checkpoint (lqrtree.planner.build)."""
+    return _whole(tmp_path_factory, ARGS + ["--workers", "2"])
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_killed_and_resumed_build_equals_the_uninterrupted_one(workers, request, tmp_path):
+    uninterrupted = request.getfixturevalue("uninterrupted" if workers == 1 else "uninterrupted_two")
+    args = ARGS + ["--workers", str(workers)]
     out = tmp_path / "killed"
-    env = dict(os.environ, LQRTREE_CHECKPOINT_S="0")        # a checkpoint after every batch
-    proc = subprocess.Popen(PY + ARGS + ["--out", str(out)], env=env,
+    env = dict(os.environ, LQRTREE_CHECKPOINT_S="0")        # a checkpoint after every commit
+    proc = subprocess.Popen(PY + args + ["--out", str(out)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ck = out / "checkpoint.json"
     deadline = time.time() + 120
@@ -60,7 +73,7 @@ def test_killed_and_resumed_build_equals_the_uninterrupted_one(uninterrupted, tm
     at_kill = load(out)                       # the files left by the kill are intact
     assert at_kill.n_nodes == killed["nodes"]
 
-    res = _run(ARGS + ["--out", str(out), "--resume"])
+    res = _run(args + ["--out", str(out), "--resume"])
     assert res.returncode == 0, res.stderr
     resumed, whole = load(out), load(uninterrupted)
     # no node lost: the tree at the kill is the first part of the resumed one
@@ -136,3 +149,65 @@ def test_resume_with_other_options_or_nothing_to_resume_is_an_error(uninterrupte
     (other / "checkpoint.json").write_bytes((uninterrupted / "checkpoint.json").read_bytes())
     (other / "tree.npz").write_bytes(b"PK\x03\x04garbage")
     _one_line_error(_run(ARGS + ["--out", str(other), "--resume"]), "is not the tree of")
+
+
+def _tree_arrays(tree, path):
+    tree.save(path)
+    return _arrays(path)
+
+
+def _resumed_from_commits(sys_, opts, pick, tmp_path):
+    """Build with a checkpoint after every commit, then resume from the states ``pick`` chooses
+    ((index, states) -> indices); each resumed build must grow the uninterrupted tree."""
+    from lqrtree.planner import BuildState, build
+    states = []
+
+    def checkpoint(tree, rep, state):
+        # as written to and read from checkpoint.json
+        states.append((tree.copy(), BuildState.from_json(json.loads(json.dumps(state.to_json()))),
+                       rep.samples_falsified))
+
+    whole, rep = build(sys_, opts, checkpoint=checkpoint, checkpoint_every_s=0.0)
+    want = _tree_arrays(whole, tmp_path / "whole.npz")
+    chosen = pick(states)
+    assert chosen and all(states[i][1].replay for i in chosen), "no checkpoint with draws in flight"
+    for i in chosen:
+        tree, state, _ = states[i]
+        again, rep2 = build(sys_, opts, resume=(tree, state))
+        got = _tree_arrays(again, tmp_path / f"resumed{i}.npz")
+        assert got.keys() == want.keys()
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=f"state {i}: {k}")
+        for k in ("samples", "nodes", "converged", "samples_inside", "samples_failed",
+                  "samples_falsified", "failure_reasons"):
+            assert getattr(rep2, k) == getattr(rep, k), (i, k)
+    return states, rep
+
+
+def test_a_windowed_build_resumed_with_draws_in_flight_grows_the_same_tree(tmp_path):
+    # two workers: every checkpoint but the last has extensions in flight, which the resume draws
+    # again against the tree's first pieces as they were when they were first drawn
+    from lqrtree.defaults import build_options
+    from lqrtree.systems import Pendulum
+    sys_ = Pendulum()
+    opts = build_options(sys_, seed=5, max_iter=40, workers=2)
+    _resumed_from_commits(sys_, opts, lambda st: [i for i in (1, len(st) // 3, 2 * len(st) // 3)
+                                                  if st[i][1].replay], tmp_path)
+
+
+def test_a_falsifying_build_resumed_with_an_exclusion_in_flight_grows_the_same_tree(tmp_path):
+    # tree falsification: a sample drawn (and excluded from the funnels that held it) but not
+    # committed when the checkpoint is taken; the checkpoint's tree holds no such exclusion and
+    # the resume makes it again
+    from lqrtree.defaults import build_options
+    from lqrtree.systems import get_system
+    sys_ = get_system("cart-pole")
+    opts = build_options(sys_, seed=5, max_iter=60, falsify_block=16, workers=2)
+
+    def in_flight(states):
+        # the states just before the falsified sample's commit: it is in flight in both
+        first = next(i for i, (_, _, f) in enumerate(states) if f > 0)
+        return [i for i in (first - 2, first - 1) if i > 0]
+
+    _, rep = _resumed_from_commits(sys_, opts, in_flight, tmp_path)
+    assert rep.samples_falsified >= 1
