@@ -123,7 +123,7 @@ class CompassGait(System):
                             "retries": 0, "fallback": False, "major_iterations": 200,
                             "state_bounds": ((-1.3, -1.3, -15.0, -15.0), (1.3, 1.3, 15.0, 15.0))}
     eval_horizon_s = 9.5
-    #: from states in no funnel, the first of the 64 nearest candidates whose rollout on the model
+    #: from states in no funnel, the first of the 256 nearest candidates whose rollout on the model
     #: walks into the gait's basin, else the nearest (least V/rho); each was measured against the
     #: one before it (docs/walker.md, "Entry by simulation": "nearest" beat the gait's own
     #: controller, "goal", on two seeds, and "simulation" beats "nearest")
