@@ -163,7 +163,7 @@ def model_derivatives(sys: System):
     return fj
 
 
-def _segment_defects(sys: System, X, U, T):
+def _segment_defects(sys: System, X, U, T, fj=None):
     """Hermite-Simpson defects of one segment per unit time, (N-1, n), and their Jacobian blocks
     (N-1, n, 2n + 2m + 1): columns x_k, x_k+1, u_k, u_k+1, T (the order of ``_defect_pattern``).
 
@@ -177,7 +177,7 @@ def _segment_defects(sys: System, X, U, T):
     N, n = X.shape
     m = U.shape[1]
     h = T / (N - 1)
-    fj = model_derivatives(sys)
+    fj = fj or model_derivatives(sys)
     F, A, B = fj(X, U)
     xc, uc = kernels.hermite_simpson_midpoints(X, U, F, h)
     Fc, Ac, Bc = fj(xc, uc)
@@ -298,10 +298,11 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
 
     flat = rows * size + cols
     jac = np.zeros((n_def, size))          # entries off the pattern stay zero: one buffer
+    fj = model_derivatives(sys)            # f, A, B of a batch of knots (also the strikes' rate)
 
     def defects(zv):
         check_time()
-        parts = [_segment_defects(sys, X, U, T) for X, U, T in lay.unpack(zv)]
+        parts = [_segment_defects(sys, X, U, T, fj) for X, U, T in lay.unpack(zv)]
         if len(parts) == 1:
             jac.flat[flat] = parts[0][1].ravel()
             return parts[0][0].ravel(), jac
@@ -317,7 +318,6 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
     if rj is None:
         def rj(x):
             return sys.reset(x), sys.reset_jacobian(x)
-    fj = model_derivatives(sys)
 
     def impact_constraint(src_idx, dst_idx):
         def fun(zv):

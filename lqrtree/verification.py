@@ -251,6 +251,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
     w_pre = max(2, int(round(opt.impact_window * (GA - 1))))
     w_post = max(1, min(int(round(opt.impact_window * (GB - 1))), GB - 2))
     fl = mini.flat()
+    pol = BatchPolicy(mini, relookup=False)      # reset for each start time below
     for k0 in sorted({GA - 1 - w_pre, GA - 1 - w_pre // 2, GA - 2}):
         if k0 < 0 or rhoA[k0] <= 0:
             return False
@@ -259,7 +260,6 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
             ellipsoid_samples(A.S[k0], rhoA[k0], M // 2, rng),
             boundary_points(A.S[k0], rhoA[k0], unit_directions(sys.n, M - M // 2 - 2 * sys.n, rng))])
         X = X[sys.admissible(X)]          # a foot below the ground is no state to certify
-        pol = BatchPolicy(mini, relookup=False)
         pol.reset(len(X))
         pol.start_at(np.full(len(X), fl.offsets[0] + k0))
         duration = (GA - 1 - k0 + w_post) * h

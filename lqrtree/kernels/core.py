@@ -66,27 +66,30 @@ def _f(kind, p, y0, y1, y2, y3, tau, out):
         out[3] = (-tau * c - mp * l * thd * thd * c * s - (mc + mp) * g * s) / (l * D)
 
 
+@_jit(inline="always")
+def _rk4_one(kind, p, x, tau, h, out, k1, k2, k3, k4, y):
+    """One RK4 step of one state x into out, the input tau held (simulation._rk4's arithmetic)."""
+    _f(kind, p, x[0], x[1], x[2], x[3], tau, k1)
+    for j in range(4):
+        y[j] = x[j] + 0.5 * h * k1[j]
+    _f(kind, p, y[0], y[1], y[2], y[3], tau, k2)
+    for j in range(4):
+        y[j] = x[j] + 0.5 * h * k2[j]
+    _f(kind, p, y[0], y[1], y[2], y[3], tau, k3)
+    for j in range(4):
+        y[j] = x[j] + h * k3[j]
+    _f(kind, p, y[0], y[1], y[2], y[3], tau, k4)
+    for j in range(4):
+        out[j] = x[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j])
+
+
 @_jit()
 def _rk4(kind, p, X, U, H):
     """simulation._rk4 of a 4-state system: row i steps by H[i] with the input U[i] held."""
-    n = X.shape[0]
     Y = np.empty_like(X)
     k1, k2, k3, k4, y = np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
-    for i in range(n):
-        h = H[i]
-        tau = U[i, 0]
-        _f(kind, p, X[i, 0], X[i, 1], X[i, 2], X[i, 3], tau, k1)
-        for j in range(4):
-            y[j] = X[i, j] + 0.5 * h * k1[j]
-        _f(kind, p, y[0], y[1], y[2], y[3], tau, k2)
-        for j in range(4):
-            y[j] = X[i, j] + 0.5 * h * k2[j]
-        _f(kind, p, y[0], y[1], y[2], y[3], tau, k3)
-        for j in range(4):
-            y[j] = X[i, j] + h * k3[j]
-        _f(kind, p, y[0], y[1], y[2], y[3], tau, k4)
-        for j in range(4):
-            Y[i, j] = X[i, j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j])
+    for i in range(X.shape[0]):
+        _rk4_one(kind, p, X[i], U[i, 0], H[i], Y[i], k1, k2, k3, k4, y)
     return Y
 
 

@@ -14,29 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from . import core
-from .core import _COMPASS_GAIT, _cg_velocity_map, _dynamics, _f, _jit
+from .core import _COMPASS_GAIT, _cg_velocity_map, _dynamics, _f, _jit, _rk4_one
 from .policy import _control, _deviation, _lookup_one, tracking_arrays
 
 #: the compass gait's methods the kernel stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "_velocity_map", "fallen",
                    "impact_detected", "wrap", "saturate")
-
-
-@_jit(inline="always")
-def _rk4_one(p, x, tau, h, out, k1, k2, k3, k4, y):
-    """simulation._rk4 of one compass-gait state (kernels.core._rk4's arithmetic)."""
-    _f(_COMPASS_GAIT, p, x[0], x[1], x[2], x[3], tau, k1)
-    for j in range(4):
-        y[j] = x[j] + 0.5 * h * k1[j]
-    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k2)
-    for j in range(4):
-        y[j] = x[j] + 0.5 * h * k2[j]
-    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k3)
-    for j in range(4):
-        y[j] = x[j] + h * k3[j]
-    _f(_COMPASS_GAIT, p, y[0], y[1], y[2], y[3], tau, k4)
-    for j in range(4):
-        out[j] = x[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j])
 
 
 @_jit(inline="always")
@@ -64,7 +47,7 @@ def _impact_detected(xp, x):
 @_jit(inline="always")
 def _step_hybrid(p, slope, x, tau, dt, xn, xc, xplus, k1, k2, k3, k4, y):
     """simulation._step_hybrid of one state into xn; returns (impacted, crossing fraction)."""
-    _rk4_one(p, x, tau, dt, xn, k1, k2, k3, k4, y)
+    _rk4_one(_COMPASS_GAIT, p, x, tau, dt, xn, k1, k2, k3, k4, y)
     g0, g1 = _guard(slope, x), _guard(slope, xn)
     if not (g0 > 0 and g1 <= 0):
         return False, 1.0
@@ -74,7 +57,7 @@ def _step_hybrid(p, slope, x, tau, dt, xn, xc, xplus, k1, k2, k3, k4, y):
         denom = glo - ghi
         s = (lo * -ghi + hi * glo) / denom if denom > 0 else 0.5 * (lo + hi)
         s = min(max(s, lo), hi)
-        _rk4_one(p, x, tau, s * dt, xc, k1, k2, k3, k4, y)
+        _rk4_one(_COMPASS_GAIT, p, x, tau, s * dt, xc, k1, k2, k3, k4, y)
         gs = _guard(slope, xc)
         below = gs <= 0
         if below:
@@ -88,11 +71,11 @@ def _step_hybrid(p, slope, x, tau, dt, xn, xc, xplus, k1, k2, k3, k4, y):
         side = 1 if below else -1
         if not (hi - lo > 1e-11 and abs(gs) > 0):
             break
-    _rk4_one(p, x, tau, hi * dt, xc, k1, k2, k3, k4, y)
+    _rk4_one(_COMPASS_GAIT, p, x, tau, hi * dt, xc, k1, k2, k3, k4, y)
     if not xc[0] < xc[1]:                      # guard_active: only a swing leg in front strikes
         return False, 1.0
     _reset(p, xc, xplus)
-    _rk4_one(p, xplus, tau, (1 - hi) * dt, xn, k1, k2, k3, k4, y)
+    _rk4_one(_COMPASS_GAIT, p, xplus, tau, (1 - hi) * dt, xn, k1, k2, k3, k4, y)
     return True, hi
 
 
