@@ -3,13 +3,18 @@ trajectory into the gait exists and its TVLQR, run on the true dynamics, reaches
 
     .venv/bin/python benchmarks/ceiling.py [--samples 120] [--seed 0] [--time-limit 60]
         [--tree DIR] [--workers 2] [--json benchmarks/results/ceiling.json]
+        [--anchors 0,-0.15,0.15] [--max-strikes 3] [--restarts 3] [--solve-timeout 20]
+        [--only-failed benchmarks/results/ceiling.json]
 
 The states are those of `lqrtree evaluate DIR --samples N --seed S` (the same region draw).  From
 each, hybrid collocation (`lqrtree.trajopt.collocate`, the walker's collocation defaults and one
 retry from a straight-line guess with random inputs) to the gait's state a lead L ahead of the
 state's nearest phase (least V of the gait's funnel), through the heel strikes the gait makes in
 that lead (at most two), the gait's own motion offset by the state's deviation as the first
-guess, for every lead in --leads within --time-limit seconds per state.  Every trajectory found is
+guess, for every lead in --leads within --time-limit seconds per state.  A stronger search counts the
+leads from further phases too (--anchors: the nearest phase shifted by these seconds, each with
+its own guess), lets a trajectory pass more strikes (--max-strikes) and retries more
+(--restarts); --only-failed searches again only from the states an earlier run did not recover.  Every trajectory found is
 then stabilised by TVLQR (final cost: the gait's funnel form at the target, as the planner's
 branches) and run from its state on the true dynamics under the tree policy, the branch tracked
 to its end and the gait's controller after it; the state counts when one of its trajectories
@@ -23,6 +28,7 @@ import os
 import sys
 import time
 from dataclasses import replace
+from itertools import product
 
 import numpy as np
 
@@ -60,21 +66,38 @@ def forward_strikes(prog, z, lay, clearance: float = 0.05):
         prog.AddLinearConstraint(np.array([[1.0, -1.0]]), [-np.inf], [-clearance], z[xi[-1][:2]])
 
 
+def anchor_rows(goal: Tree, links, j: int, offsets) -> list[int]:
+    """The gait's rows ``offsets`` seconds after row j (before, for negative ones), around the
+    cycle: the phases a search starts its guess from besides the nearest one."""
+    a, b = int(links.offsets[0]), int(links.offsets[1])
+    t = links.t[a:b]
+    period = t[-1] - t[0]
+    rows = []
+    for off in offsets:
+        tau = t[0] + (links.t[j] - t[0] + off) % period
+        rows.append(a + int(np.argmin(np.abs(t - tau))))
+    return rows
+
+
 def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: int = 1,
-         backward: bool = False) -> list[dict]:
+         backward: bool = False, anchors=(0.0,), max_strikes: int = 2,
+         solve_timeout: float | None = None) -> list[dict]:
     """Every lead's hybrid collocation from x into the gait (``restarts`` more tries from random
     guesses after a failure; time_limit seconds for all; ``backward``: strikes with the swing leg
-    behind allowed): one record per target tried, with the TVLQR along the trajectory (``sols``)
-    where one was found."""
+    behind allowed), the lead counted from the state's nearest phase shifted by each of
+    ``anchors`` seconds, through at most ``max_strikes`` strikes: one record per target tried,
+    with the TVLQR along the trajectory (``sols``) where one was found."""
     sys_ = goal.system
     links = snapshot(goal)[4]
     j = goal.nearest(x)
     co = replace(CollocationOptions(**sys_.collocation_defaults), retries=restarts)
+    if solve_timeout:
+        co = replace(co, timeout_s=solve_timeout)
     rng = np.random.default_rng(seed)
     t_end = time.perf_counter() + time_limit
     out, tried = [], set()
-    for lead in leads:
-        target, path, strikes = advance(links, j, lead, max_impacts=2)
+    for (anchor, j0), lead in product(zip(anchors, anchor_rows(goal, links, j, anchors)), leads):
+        target, path, strikes = advance(links, j0, lead, max_impacts=max_strikes)
         left = t_end - time.perf_counter()
         if target in tried or left <= 0:
             continue
@@ -84,8 +107,8 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
                         guess=tree_guess(sys_, links, path, x),
                         extra_constraints=None if backward else forward_strikes)
         segs = res.trajectory.segments if res.success else []
-        out.append({"lead": lead, "strikes": strikes, "target": int(target), "status": res.status,
-                    "solve_s": round(res.wall_time_s, 2),
+        out.append({"lead": lead, "anchor": anchor, "strikes": strikes, "target": int(target),
+                    "status": res.status, "solve_s": round(res.wall_time_s, 2),
                     "forward": bool(all(sys_.guard_active(g.x[-1]) for g in segs[:-1])),
                     "sols": tvlqr(sys_, res.trajectory, links.S[target]) if res.success else None})
     return out
@@ -112,14 +135,16 @@ def branch_rollouts(goal: Tree, X: np.ndarray, cands: list[tuple[int, dict]]) ->
 
 
 def ceiling(goal: Tree, X: np.ndarray, leads=LEADS, time_limit: float = 60.0, seed: int = 0,
-            workers: int = 1, restarts: int = 1, backward: bool = False) -> dict:
+            workers: int = 1, restarts: int = 1, backward: bool = False, anchors=(0.0,),
+            max_strikes: int = 2, solve_timeout: float | None = None) -> dict:
     """Per state: whether a trajectory was found, whether one's rollout succeeded, and the lead and
     strikes of the shortest such one (feasible: *_lead / *_strikes; successful: ok_*)."""
     from lqrtree.parallel import make_executor
     t0 = time.perf_counter()
     pool = make_executor(workers)
     try:
-        tries = pool.map(plan, [(goal, x, leads, time_limit, [seed, i], restarts, backward)
+        tries = pool.map(plan, [(goal, x, leads, time_limit, [seed, i], restarts, backward,
+                                  anchors, max_strikes, solve_timeout)
                                  for i, x in enumerate(X)])
     finally:
         pool.close()
@@ -154,6 +179,15 @@ def main() -> None:
     ap.add_argument("--restarts", type=int, default=1, help="tries from random guesses after a failed solve")
     ap.add_argument("--backward-strikes", action="store_true",
                     help="let collocation strike with the swing leg behind (as the issue's figures)")
+    ap.add_argument("--anchors", default="0",
+                    help="phase offsets [s] of the rows the leads count from, comma-separated "
+                         "(0: the state's nearest phase)")
+    ap.add_argument("--max-strikes", type=int, default=2, help="heel strikes a trajectory may pass")
+    ap.add_argument("--solve-timeout", type=float, default=None,
+                    help="seconds per solve (default: the walker's collocation default)")
+    ap.add_argument("--only-failed", metavar="JSON",
+                    help="a previous run's figures on the same states: search again only from the "
+                         "states it did not recover, and count its recovered ones in")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", metavar="FILE", help="write the figures (e.g. benchmarks/results/ceiling.json)")
     a = ap.parse_args()
@@ -172,9 +206,23 @@ def main() -> None:
         raise SystemExit("ceiling.py measures a walker's tree (a limit-cycle goal)")
     t_goal = time.perf_counter() - t0
     X = region_states(goal.system, a.samples, a.seed)
-    res = ceiling(goal, X, leads, a.time_limit, a.seed, a.workers, a.restarts,
-                  a.backward_strikes)
-    rows = res["states"]
+    anchors = tuple(float(v) for v in a.anchors.split(","))
+    todo = np.arange(len(X))
+    rows = [None] * len(X)
+    if a.only_failed:
+        import json
+        with open(a.only_failed) as fh:
+            prev = json.load(fh)["per_state"]
+        if len(prev) != len(X) or not np.allclose([r["x0"] for r in prev], X):
+            raise SystemExit(f"{a.only_failed} holds other states than --samples {a.samples} "
+                             f"--seed {a.seed}")
+        rows = [{k: v for k, v in r.items() if k != "x0"} if r["success"] else None for r in prev]
+        todo = np.array([i for i, r in enumerate(rows) if r is None], dtype=int)
+        print(f"searching again from the {len(todo)} states {a.only_failed} did not recover")
+    res = ceiling(goal, X[todo], leads, a.time_limit, a.seed, a.workers, a.restarts,
+                  a.backward_strikes, anchors, a.max_strikes, a.solve_timeout)
+    for i, r in zip(todo, res["states"]):
+        rows[i] = r
     t = time.perf_counter()
     root = goal_success(tree or goal, rollouts(tree or goal, X, root_only=True))
     ok_tree = goal_success(tree, rollouts(tree, X)) if tree else None
@@ -184,15 +232,17 @@ def main() -> None:
     N = len(rows)
     fig = {
         "system": goal.system.name, "samples": N, "seed": a.seed, "leads_s": list(leads),
-        "time_limit_s": a.time_limit, "restarts": a.restarts,
+        "time_limit_s": a.time_limit, "restarts": a.restarts, "anchors_s": list(anchors),
+        "max_strikes": a.max_strikes, "solve_timeout_s": a.solve_timeout,
+        "only_failed": a.only_failed, "searched": len(todo),
         "backward_strikes": a.backward_strikes, "workers": a.workers, "tree": a.tree,
         "feasible_fraction": feas.mean(), "ceiling_fraction": succ.mean(),
         "root_only_success_fraction": root.mean(),
         "tree_success_fraction": ok_tree.mean() if tree else None,
         "ceiling_or_root_fraction": (succ | root).mean(),
-        "feasible_by_strikes": split(rows, "feasible", "strikes", (0, 1, 2)),
+        "feasible_by_strikes": split(rows, "feasible", "strikes", range(a.max_strikes + 1)),
         "feasible_by_lead": split(rows, "feasible", "lead", leads),
-        "success_by_strikes": split(rows, "success", "ok_strikes", (0, 1, 2)),
+        "success_by_strikes": split(rows, "success", "ok_strikes", range(a.max_strikes + 1)),
         "success_by_lead": split(rows, "success", "ok_lead", leads),
         "trajectories_found": sum(r["trajectories"] for r in rows),
         "backward_trajectories": sum(not t["forward"] for r in rows for t in r["tries"]),
@@ -201,12 +251,14 @@ def main() -> None:
                    "root_and_tree": t_eval, "total": time.perf_counter() - t0},
     }
     print(f"ceiling of {fig['system']}: {N} states of `evaluate --seed {a.seed}`'s region draw, "
-          f"leads {', '.join(map(str, leads))} s, {a.time_limit:g} s per state, {a.workers} worker(s)")
-    print(f"  feasible trajectory      {feas.mean():.3f} ({feas.sum()}/{N}); by strikes 0/1/2 "
-          f"{'/'.join(map(str, fig['feasible_by_strikes'].values()))}; shortest lead {fig['feasible_by_lead']}"
+          f"leads {', '.join(map(str, leads))} s from phases {', '.join(map(str, anchors))} s on, "
+          f"<= {a.max_strikes} strikes, {a.time_limit:g} s per state, {a.workers} worker(s)"
+          + (f"; {len(todo)} searched again, the rest from {a.only_failed}" if a.only_failed else ""))
+    print(f"  feasible trajectory      {feas.mean():.3f} ({feas.sum()}/{N}); by strikes "
+          f"{'/'.join(fig['feasible_by_strikes'])} {'/'.join(map(str, fig['feasible_by_strikes'].values()))}; shortest lead {fig['feasible_by_lead']}"
           .replace("'", ""))
-    print(f"  rollout succeeds         {succ.mean():.3f} ({succ.sum()}/{N}); by strikes 0/1/2 "
-          f"{'/'.join(map(str, fig['success_by_strikes'].values()))}; shortest lead {fig['success_by_lead']}"
+    print(f"  rollout succeeds         {succ.mean():.3f} ({succ.sum()}/{N}); by strikes "
+          f"{'/'.join(fig['success_by_strikes'])} {'/'.join(map(str, fig['success_by_strikes'].values()))}; shortest lead {fig['success_by_lead']}"
           .replace("'", ""))
     print(f"  gait controller alone    {root.mean():.3f} ({root.sum()}/{N})")
     if tree:

@@ -103,6 +103,11 @@ class BatchPolicy:
                 c(fl.K, dtype=float), c(fl.u0, dtype=float), c(self.sys.wrap_mask, dtype=bool),
                 c(self.sys.u_min, dtype=float), c(self.sys.u_max, dtype=float))
 
+        #: the whole noise-free rollout of such a tree, compiled (kernels.fixed_point_rollout_kernel)
+        self._fixed_point_run = (kernels.fixed_point_rollout_kernel(self.sys)
+                                 if self._fixed_point is not None else None)
+        self.stay = np.ascontiguousarray(self.stay, dtype=bool)
+
         # a walker's loops that never look up on their own (the verifiers' and entry's test
         # rollouts): simulation.simulate runs them in one compiled loop (kernels.rollout)
         self._walker = None
@@ -123,6 +128,8 @@ class BatchPolicy:
         would; None where it does not apply (not a walker's policy without re-look-ups and entry,
         numba off, a loop not yet placed on a piece).  Loops that fell keep the state they fell
         at, as in numpy, but their piece and clock are not followed further."""
+        if self._walker is None and self._fixed_point_run is not None and len(self.piece) == len(x0):
+            return self._fixed_point_rollout(x0, duration, dt, t0, stop_on_fall)
         if self._walker is None or len(self.piece) != len(x0) or (self.piece < 0).any():
             return None
         c = np.ascontiguousarray
@@ -133,6 +140,51 @@ class BatchPolicy:
                            self.feedforward_lead, self.impact_clock == "resync", stop_on_fall)
         self.piece, self.offset, self.x_prev, self.t_prev, self.u_prev = piece, offset, x_prev, t_prev, u_prev
         return out
+
+    def _fixed_point_rollout(self, x0: np.ndarray, duration: float, dt: float, t0: float,
+                             stop_on_fall: bool):
+        """:meth:`compiled_rollout` of a tree without impacts: the compiled loop
+        (kernels.fixed_point_rollout_kernel) between the steps at which a loop looks up again,
+        those steps by :meth:`_call_fixed_point`'s numpy rest and simulate's step."""
+        from .simulation import _rk4
+        B, n, m = len(x0), self.sys.n, self.sys.m
+        steps = int(round(duration / dt))
+        T = t0 + dt * np.arange(steps + 1)
+        xs = np.empty((B, steps + 1, n))
+        us = np.zeros((B, steps + 1, m))
+        xs[:, 0] = x0
+        fallen = np.zeros(B, dtype=bool)
+        self.piece = np.ascontiguousarray(self.piece, dtype=np.int64)
+        self.offset = np.ascontiguousarray(self.offset, dtype=float)
+        new = self.piece < 0
+        if steps and new.any():                      # the first call's entry
+            self._enter(new, np.full(B, T[0]), np.ascontiguousarray(xs[:, 0]))
+        limit = 1.0 + self.relookup_margin
+        k = 0
+        while k < steps:
+            self.last_lookup = np.ascontiguousarray(self.last_lookup, dtype=float)
+            self.committed = np.ascontiguousarray(self.committed, dtype=bool)
+            k, u, outside = self._fixed_point_run(
+                k, steps, dt, T, xs, us, fallen, stop_on_fall, self.piece, self.offset,
+                self.relookup, self.last_lookup, self.relookup_period_s, self.stay, self.committed,
+                limit, *self._fixed_point)
+            if k >= steps:
+                break
+            t, X = np.full(B, T[k]), np.ascontiguousarray(xs[:, k])
+            idx = self._reenter(outside, t, X)
+            if len(idx):
+                u[idx] = self._compiled_call(t[idx], np.ascontiguousarray(X[idx]), self.piece[idx],
+                                             self.offset[idx], hand_over=False)[0]
+            us[:, k] = u
+            x = _rk4(self.sys, X, u, dt)
+            bad = ~np.all(np.isfinite(x), axis=1) | self.sys.fallen(x)
+            if stop_on_fall:
+                x[bad | fallen] = xs[bad | fallen, k]
+            fallen |= bad
+            xs[:, k + 1] = x
+            k += 1
+        us[:, -1] = us[:, -2] if steps else 0.0
+        return T, xs, us, np.zeros(B, dtype=int), fallen, [[] for _ in range(B)]
 
     # ---- state --------------------------------------------------------------------------
     def reset(self, batch: int = 1) -> None:

@@ -135,3 +135,39 @@ def test_compiled_walker_model_derivatives_are_the_numpy_ones():
             return super().reset(x)
     assert kernels.reset_kernel(Other()) is None and kernels.jacobians_kernel(Other()) is not None
     assert kernels.jacobians_kernel(get_system("cart-pole")) is None
+
+
+def test_compiled_cart_pole_tree_rollouts_are_the_numpy_ones(monkeypatch):
+    # a cart-pole tree's closed loops from states in its funnels and in none (re-look-ups,
+    # hand-overs, saturation): the compiled rollout (kernels.fixed_point_rollout_kernel, which
+    # hands the steps with a re-look-up back to numpy) gives simulate's states, inputs and clocks
+    from lqrtree.defaults import build_options
+    from lqrtree.funnel import ellipsoid_samples
+    from lqrtree.planner import build
+    from lqrtree.policy import BatchPolicy
+    cp = get_system("cart-pole")
+    tree, _ = build(cp, build_options(cp, max_iter=3, max_samples=6, seed=4))
+    rng = np.random.default_rng(3)
+    fl = tree.flat()
+    rows = rng.choice(np.nonzero(fl.rho > 0)[0], 20)
+    inside = [fl.x0[r] + ellipsoid_samples(fl.S[r], 0.5 * fl.rho[r], 1, rng)[0] for r in rows]
+    X0 = np.concatenate([inside, cp.sample_region.sample(rng, 20)])
+
+    def run():
+        pol = BatchPolicy(tree)
+        pol.reset(len(X0))
+        roll = simulation.simulate(cp, pol, X0, 4.0, cp.control_dt)
+        return pol, roll
+    pf, fast = run()
+    assert pf._fixed_point_run is not None
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "fixed_point_rollout_kernel", lambda sys: None)
+        ps, slow = run()
+    assert ps._fixed_point_run is None
+    assert np.isfinite(ps.last_lookup).sum() >= 5         # loops that looked up again on the way
+    np.testing.assert_array_equal(fast.fallen, slow.fallen)
+    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.u, slow.u, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(pf.piece, ps.piece)
+    np.testing.assert_allclose(pf.offset, ps.offset, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(pf.last_lookup, ps.last_lookup)

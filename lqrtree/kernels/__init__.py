@@ -27,9 +27,9 @@ from .collocation import hermite_simpson_defects, hermite_simpson_midpoints
 from .core import available, jacobians_kernel, reset_kernel, rk4_kernel
 from .policy import control_kernel, fixed_point_policy, lookup_kernel
 from .riccati import riccati_sweep
-from .rollout import walker_rollout_kernel
+from .rollout import fixed_point_rollout_kernel, walker_rollout_kernel
 from .verifier import sampling_kernel
 
 __all__ = ["available", "rk4_kernel", "jacobians_kernel", "reset_kernel", "control_kernel", "fixed_point_policy", "lookup_kernel",
            "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel",
-           "walker_rollout_kernel"]
+           "walker_rollout_kernel", "fixed_point_rollout_kernel"]

@@ -8,6 +8,8 @@ at the post-impact piece, estimated from the guard's rate; an unexpected one loo
 and enters the funnel found at its refined clock; hand-overs at the ends of pieces; the TVLQR
 input, the nominal input fed forward half a sample), then one RK4 step with the strike searched
 (Illinois) and the reset applied, and a fallen loop frozen.  Only the compass gait's own model.
+Trees without impacts (the cart-pole's) have their own loop below, which hands the rare step at
+which a loop looks up again back to numpy.
 """
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ import numpy as np
 
 from . import core
 from .core import _COMPASS_GAIT, _cg_velocity_map, _dynamics, _f, _jit, _rk4_one
-from .policy import _control, _deviation, _lookup_one, tracking_arrays
+from .policy import _control, _deviation, _lookup_one, fixed_point_policy, tracking_arrays
+from ..systems.base import System
 
 #: the compass gait's methods the kernel stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "_velocity_map", "fallen",
@@ -211,5 +214,74 @@ def walker_rollout_kernel(sys, fl, pieces: dict, impact: np.ndarray, allowed, ou
         T = t0 + dt * np.arange(steps + 1)
         times = [itimes[b, :nimp[b]].tolist() for b in range(B)]
         return T, xs, us, impacts, fallen, times
+
+    return run
+
+
+# ---- trees without impacts (the cart-pole's) -----------------------------------------------
+# A cart-pole build tests its tree on blocks of samples by rollouts (planner._falsification_block):
+# ~6000 steps of the batch policy's call and one RK4 step each, 4.9 s of a 12 s build in the
+# parent between the workers' extensions (cProfile), the numpy per-step overhead nearly all of it.
+
+@_jit()
+def _fixed_point_rollout(kind, p, k, steps, dt, T, xs, us, fallen, stop_on_fall, piece, offset,
+                         relookup, last_lookup, period, stay, committed, limit, t0, tf, G, h,
+                         offsets, next_piece, next_t, hands_over, x0, xd0, S, rho, K, u0, wrap,
+                         u_min, u_max):
+    """``simulation.simulate``'s steps k, k + 1, ... of a tree without impacts under
+    ``BatchPolicy._call_fixed_point`` (noise-free), in their arithmetic: the policy's compiled
+    call for every loop, then one RK4 step each, non-finite loops frozen.  Stops before finishing
+    the first step at which a loop would look up again (outside its funnel, its look-up period
+    passed, not staying or committed; the look-up is numpy's) and returns (that step, its inputs
+    so far, who is outside); (steps, ...) at the end.  ``piece``, ``offset``, ``xs``, ``us`` and
+    ``fallen`` are updated in place."""
+    B, n = xs.shape[0], xs.shape[2]
+    outside = np.empty(B, dtype=np.bool_)
+    t = np.empty(B)
+    X = np.empty((B, n))
+    xn = np.empty(n)
+    k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    u = np.zeros((B, u0.shape[1]))
+    while k < steps:
+        for b in range(B):
+            t[b] = T[k]
+            for i in range(n):
+                X[b, i] = xs[b, k, i]
+        u = fixed_point_policy(t, X, piece, offset, True, t0, tf, G, h, offsets, next_piece, next_t,
+                               hands_over, x0, xd0, S, rho, K, u0, wrap, u_min, u_max, limit, outside)
+        if relookup:
+            for b in range(B):
+                if outside[b] and T[k] - last_lookup[b] >= period and not stay[piece[b]] and not committed[b]:
+                    return k, u, outside
+        for b in range(B):
+            us[b, k, 0] = u[b, 0]
+            _rk4_one(kind, p, X[b], u[b, 0], dt, xn, k1, k2, k3, k4, y)
+            bad = False
+            for i in range(n):
+                if not np.isfinite(xn[i]):
+                    bad = True
+            if stop_on_fall and (bad or fallen[b]):
+                for i in range(n):
+                    xn[i] = xs[b, k, i]
+            fallen[b] = fallen[b] or bad
+            for i in range(n):
+                xs[b, k + 1, i] = xn[i]
+        k += 1
+    return k, u, outside
+
+
+def fixed_point_rollout_kernel(sys):
+    """``run(k, steps, dt, T, xs, us, fallen, stop_on_fall, piece, offset, relookup, last_lookup,
+    period, stay, committed, limit, *fixed_point_arrays)`` for ``sys`` (:func:`_fixed_point_rollout`),
+    or None: numba off, or not the cart-pole's own model (one input, base wrap, no fall)."""
+    if not core.available():
+        return None
+    dyn = _dynamics(sys)
+    if dyn is None or dyn[0] == _COMPASS_GAIT or sys.m != 1 or type(sys).fallen is not System.fallen:
+        return None
+    kind, p = dyn
+
+    def run(k, steps, dt, T, xs, us, fallen, stop_on_fall, *rest):
+        return _fixed_point_rollout(kind, p, k, steps, dt, T, xs, us, fallen, stop_on_fall, *rest)
 
     return run
