@@ -10,7 +10,7 @@ the parent and its workers over wall time) show whether the workers found free c
 per second also depend on the tree each build grew (covered samples cost little), so extension
 attempts per second are printed beside them.
 
-    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait] [--window W]
+    .venv/bin/python benchmarks/workers.py [--seconds 120] [--systems cart-pole compass-gait] [--window W] [--repeat R]
 """
 import argparse
 import os
@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import git_rev, machine, write_json  # noqa: E402
 
+from lqrtree.parallel import make_executor  # noqa: E402
 from lqrtree.planner import build, goal_tree, window  # noqa: E402
 from lqrtree.systems import get_system  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
@@ -99,6 +100,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--window", type=int, default=None,
                     help="BuildOptions.window of the builds with two workers or more (default: its default)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run every worker count this many times, in turns, and print the median "
+                         "speed-up of each round's builds (the machine's own speed drifts between runs)")
     ap.add_argument("--json", default="workers.json", help="file name under benchmarks/results")
     a = ap.parse_args()
     if not a.seconds > 0:
@@ -109,25 +113,47 @@ def main():
         goal, made_s = the_goal(sys_, build_options(sys_, seed=a.seed), a.seed)
         print(f"{name}: goal {'made in %.1f s' % made_s if made_s else 'read from out/bench'} "
               "(not counted)", flush=True)
-        first = None
-        for w in a.workers:
+        first = {}                 # round -> the first worker count's rate
+        for rnd, w in [(r, w) for r in range(a.repeat) for w in a.workers]:
             opts = build_options(sys_, seed=a.seed, workers=w, time_limit_s=a.seconds,
                                  window=a.window if w > 1 else None)
-            with CpuMeter() as meter:
-                _, rep = build(sys_, opts, goal=goal)
+            # the workers are started (each imports pydrake, the solvers and the kernels, ~1 s)
+            # before the clock, as the goal is made before it: `lqrtree build` starts them while
+            # it makes the goal
+            pool, pool_s = None, 0.0
+            if w > 1:
+                t = time.perf_counter()
+                pool = make_executor(w)
+                pool.warm()
+                pool_s = time.perf_counter() - t
+            try:
+                with CpuMeter() as meter:
+                    _, rep = build(sys_, opts, goal=goal, pool=pool)
+            finally:
+                if pool is not None:
+                    pool.close()
             cores = meter.cpu_s / rep.wall_time_s
             rate = rep.samples / rep.wall_time_s
             ext_rate = (rep.samples - rep.samples_inside) / rep.wall_time_s
-            first = first or rate
+            first.setdefault(rnd, rate)
             rows.append({"system": name, "workers": w, "window": window(opts), "seconds": rep.wall_time_s,
                          "samples": rep.samples,
                          "nodes": rep.nodes, "samples_failed": rep.samples_failed,
-                         "converged": rep.converged, "samples_per_s": rate, "speedup": rate / first,
-                         "extensions_per_s": ext_rate, "cores_used": cores})
+                         "converged": rep.converged, "samples_per_s": rate, "speedup": rate / first[rnd], "round": rnd,
+                         "extensions_per_s": ext_rate, "cores_used": cores, "pool_start_s": pool_s,
+                         "samples_per_s_with_pool_start": rep.samples / (rep.wall_time_s + pool_s)})
             print(f"{name:13s} workers {w} (window {window(opts)}): {rep.samples:5d} samples, {rep.nodes:4d} nodes in "
-                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first:.2f}x one worker); "
+                  f"{rep.wall_time_s:6.1f} s = {rate:6.3f} samples/s ({rate / first[rnd]:.2f}x one worker); "
                   f"{ext_rate:.3f} extensions/s; {cores:.2f} cores used"
-                  f"{'; converged' if rep.converged else ''}", flush=True)
+                  f"{'; converged' if rep.converged else ''}"
+                  + (f"; workers started in {pool_s:.1f} s before (with it: "
+                     f"{rep.samples / (rep.wall_time_s + pool_s) / first[rnd]:.2f}x)" if pool else ""), flush=True)
+        for w in a.workers[1:] if a.repeat > 1 else ():
+            mine = [r for r in rows if r["system"] == name and r["workers"] == w]
+            sp = sorted(r["speedup"] for r in mine)
+            print(f"{name:13s} workers {w}: median speed-up {float(np.median(sp)):.2f}x over {len(sp)} rounds "
+                  f"({', '.join(f'{v:.2f}' for v in sp)}); median cores used "
+                  f"{float(np.median([r['cores_used'] for r in mine])):.2f}", flush=True)
     path = write_json(a.json, {"commit": git_rev(), "machine": machine(), "seconds": a.seconds,
                                "load_average_at_end": os.getloadavg(), "rows": rows})
     print(f"wrote {path}")

@@ -87,6 +87,9 @@ class Executor:
     """In process, its thread pools pinned until :meth:`close`: a submitted task runs when its
     result is asked for."""
 
+    #: how many tasks run at once
+    size = 1
+
     def __init__(self):
         self._limiter = _limit_threads()
 
@@ -103,6 +106,16 @@ class Executor:
         """The task's return value (its exception raised here), once :meth:`wait` said True."""
         return handle.fn(*handle.args)
 
+    def running(self, handles) -> int:
+        """How many of these submitted tasks have not ended yet (in process: none runs before
+        its result is asked for)."""
+        return 0
+
+    def warm(self, block: bool = True) -> None:
+        """Have every worker load what extensions run (imports of pydrake, the solvers and the
+        kernels: ~1 s per fresh process) before the first task needs it; ``block``: wait until
+        all have.  In process (and on Ray, whose workers are started by Ray) nothing to do."""
+
     def map(self, fn, arg_lists, stop=None):
         """``[fn(*a) for a in arg_lists]`` in order; None once ``stop()`` holds before all are back."""
         handles = [self.submit(fn, *a) for a in arg_lists]
@@ -116,6 +129,12 @@ class Executor:
     def close(self):
         if self._limiter is not None:
             self._limiter.restore_original_limits()
+
+
+def _warm_up() -> None:
+    """What a worker's first extension would import, loaded ahead of it."""
+    import importlib
+    importlib.import_module(f"{__package__}.planner")   # pydrake, the solvers, numba, the kernels
 
 
 def _init_worker():
@@ -178,6 +197,7 @@ class _Processes(Executor):
         os.environ.update(_single_thread_env())
         super().__init__()
         ctx = mp.get_context("forkserver")
+        self.size = workers
         self._workers = []
         for _ in range(workers):
             mine, theirs = ctx.Pipe()
@@ -189,6 +209,7 @@ class _Processes(Executor):
         self._cv = threading.Condition()
         self._queue = deque()          #: (ticket, fn, args) not handed to a worker yet
         self._done = {}                #: ticket -> (ok, value)
+        self._dropped = set()          #: tickets whose outcome nobody will ask for (warm-ups)
         self._tickets = itertools.count()
         self._closing = False
         self._broken = None            #: why the pool cannot go on (a worker died)
@@ -204,6 +225,18 @@ class _Processes(Executor):
         self._wake_w.send_bytes(b"")
         return ticket
 
+    def warm(self, block: bool = True) -> None:
+        with self._cv:
+            tickets = [next(self._tickets) for _ in self._workers]
+            # queued together, so that the dispatcher hands one to each (idle) worker
+            self._queue.extend((t, _warm_up, ()) for t in tickets)
+            if not block:
+                self._dropped.update(tickets)
+        self._wake_w.send_bytes(b"")
+        for t in tickets if block else ():
+            self.wait(t)
+            self.result(t)
+
     def wait(self, handle, stop=None) -> bool:
         with self._cv:
             while handle not in self._done and self._broken is None:
@@ -211,6 +244,10 @@ class _Processes(Executor):
                     return False
                 self._cv.wait(_POLL_S)
             return True
+
+    def running(self, handles) -> int:
+        with self._cv:
+            return sum(h not in self._done for h in handles)
 
     def result(self, handle):
         with self._cv:
@@ -276,7 +313,10 @@ class _Processes(Executor):
                                            f"{w.proc.exitcode})") from None
                     with self._cv:
                         w.ticket = None
-                        self._done[ticket] = (ok, value)
+                        if ticket in self._dropped:
+                            self._dropped.discard(ticket)
+                        else:
+                            self._done[ticket] = (ok, value)
                         self._cv.notify_all()
         except Exception as exc:
             with self._cv:
@@ -338,6 +378,7 @@ class _Ray(Executor):
         except ImportError:
             raise RuntimeError("--executor ray needs Ray: pip install 'lqrtree[cluster]'") from None
         self.ray = ray
+        self.size = workers
         self._owner = not ray.is_initialized()
         if self._owner:
             env = {"env_vars": _single_thread_env()}
@@ -382,6 +423,13 @@ class _Ray(Executor):
                 return True
             if stop is not None and stop():
                 return False
+
+    def running(self, handles) -> int:
+        handles = list(handles)
+        if not handles:
+            return 0
+        ready, _ = self.ray.wait(handles, num_returns=len(handles), timeout=0)
+        return len(handles) - len(ready)
 
     def result(self, handle):
         self._outstanding.discard(handle)

@@ -531,7 +531,8 @@ def window(opts: BuildOptions) -> int:
 def build(system: System | str, opts: BuildOptions | None = None, *, progress=None,
           checkpoint=None, checkpoint_every_s: float = 30.0, goal: Tree | None = None,
           resume: tuple[Tree, BuildState] | None = None, stop: StopCondition | None = None,
-          executor: str | None = None, address: str | None = None) -> tuple[Tree, BuildReport]:
+          executor: str | None = None, address: str | None = None,
+          pool=None) -> tuple[Tree, BuildReport]:
     """Grow a tree (Alg. 2).  ``progress(report, streak, max_iter)`` is called after each commit
     of an extension; ``checkpoint(tree, report, state)`` now and then (after a commit) and at the
     end, with the :class:`BuildState` to resume from.  Ctrl-C stops cleanly: the partial tree and
@@ -540,7 +541,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     two minutes).  ``resume``: a checkpoint's (tree, state) to go on from.  ``stop``: when to
     end (default: ``opts.time_limit_s`` from now, or the first Ctrl-C); on a resumed build the
     time limit counts from the resume, and the report's ``wall_time_s`` adds up all runs.
-    ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`).
+    ``executor``/``address``: where the workers run (:func:`lqrtree.parallel.make_executor`);
+    ``pool``: an executor already started for ``opts.workers`` (used, not closed).
 
     The draws and the commits form one sequence that no timing changes (a sliding window of
     W = :func:`window` extensions):
@@ -576,8 +578,19 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     lag = window(opts)
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
-    run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
-    run.stop = stop
+    from .parallel import make_executor
+    own_pool = pool is None
+    if own_pool:
+        pool = make_executor(opts.workers, executor, address)
+    # the workers start (imports, ~1 s each) while this process makes the goal or reads its state
+    pool.warm(block=False)
+    try:
+        run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
+    except BaseException:
+        if own_pool:
+            pool.close()
+        raise
+    run.stop, run.pool = stop, pool
     run.tree.meta = {**run.tree.meta, "build_options": opts.to_json(), "system_description": sys.describe()}
     if run.falsify:
         run.tree.meta["lookup"] = "cost_to_go"     # see BatchPolicy.lookup
@@ -586,8 +599,6 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     if checkpoint is not None and resume is None:   # the goal alone is already a usable tree
         run.save(checkpoint)
     last_ck = time.perf_counter()
-    from .parallel import make_executor
-    pool = make_executor(opts.workers, executor, address)
     previous = _catch_sigint(stop)
     try:
         run.redraw(pool)
@@ -614,7 +625,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     except KeyboardInterrupt:
         run.rep.interrupted = True
     finally:
-        pool.close()
+        if own_pool:
+            pool.close()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
     run.discard()
@@ -691,6 +703,7 @@ class _Run:
     #: the policy that :meth:`_recovered` asks, kept while the tree's flat arrays are the same
     entry_policy: object = None
     stop: StopCondition = NEVER
+    pool: object = None                  #: the build's executor (falsification blocks share it)
 
     def __post_init__(self):
         self.falsify = _falsifies(self.sys, self.opts)
@@ -699,6 +712,7 @@ class _Run:
         self.bound = self.streak         #: the streak if every uncommitted sample failed
         self.version = 0                 #: counts the tree's changes (the snapshot's key)
         self._snap = None                #: (version, the shared snapshot of the tree then)
+        self._tree_snap = None           #: ((tree, version), the shared tree then)
 
     @classmethod
     def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None) -> "_Run":
@@ -762,7 +776,19 @@ class _Run:
     # ---- drawing ------------------------------------------------------------------------------
     def refill(self, tree: Tree) -> None:
         t = time.perf_counter()
-        self.queue.extend(_falsification_block(tree, self.sys, self.rng, self.opts.falsify_block))
+        # workers with no extension to run (the build's tail, where nearly every sample is
+        # covered) roll out a share of the block; each loop's verdict is the same wherever it runs
+        idle = 0
+        if self.pool is not None and self.pool.size > 1:
+            idle = self.pool.size - self.pool.running([e.handle for e in self.pending if e.x_s is not None])
+        shared = None
+        if idle > 0:
+            from .parallel import Shared
+            if self._tree_snap is None or self._tree_snap[0] != (id(tree), self.version):
+                self._tree_snap = ((id(tree), self.version), Shared(tree))   # sent once per version
+            shared = self._tree_snap[1]
+        self.queue.extend(_falsification_block(tree, self.sys, self.rng, self.opts.falsify_block,
+                                               self.pool, idle, shared))
         self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
 
     def _recovered(self, tree: Tree, x_s: np.ndarray) -> bool:
@@ -909,15 +935,29 @@ class _Run:
         self.bound = self.streak + sum(p.samples for p in self.pending)
 
 
-def _falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int):
-    """k samples, whether a funnel holds each, and whether the tree's policy takes the held ones
-    to the goal (one vectorised rollout, the evaluation's horizon and success test)."""
+def _reach(tree: Tree, X: np.ndarray) -> np.ndarray:
+    """Whether the tree's policy takes each state to the goal (one vectorised rollout, the
+    evaluation's horizon and success test; each loop's verdict is its own)."""
     from .evaluation import goal_success, rollouts
+    return goal_success(tree, rollouts(tree, X))
+
+
+def _falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int, pool=None,
+                         helpers: int = 0, shared=None):
+    """k samples, whether a funnel holds each, and whether the tree's policy takes the held ones
+    to the goal (:func:`_reach`); ``helpers`` idle workers of ``pool`` roll out a share of them
+    (``shared``: the tree as a :class:`lqrtree.parallel.Shared`)."""
     X = np.stack([sys.sample_states(sys.sample_region, rng) for _ in range(k)])
     held = np.array([tree.contains(x) for x in X], dtype=bool)
     reached = np.zeros(k, dtype=bool)
     if held.any():
-        reached[held] = goal_success(tree, rollouts(tree, X[held]))
+        parts = np.array_split(X[held], helpers + 1) if helpers > 0 and held.sum() >= 8 else [X[held]]
+        handles = [pool.submit(_reach, shared, P) for P in parts[1:]]
+        out = [_reach(tree, parts[0])]
+        for h in handles:
+            pool.wait(h)
+            out.append(pool.result(h))
+        reached[held] = np.concatenate(out)
     return list(zip(X, held, reached))
 
 
