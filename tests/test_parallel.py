@@ -99,6 +99,16 @@ def _arrays(tree, tmp_path, name):
         return {k: z[k] for k in z.files if k != "metadata"}
 
 
+def _assert_same_build(tree, rep, lazy, lazy_rep, tmp_path):
+    """The same tree file's arrays and the same report (times aside)."""
+    a, b = _arrays(tree, tmp_path, "procs"), _arrays(lazy, tmp_path, "lazy")
+    assert a.keys() == b.keys() and len(a["piece_table"]) > 1
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0} == \
+        lazy_rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0}
+
+
 def test_a_windowed_build_does_not_depend_on_when_results_come_back(tmp_path, monkeypatch):
     # two workers in processes, against the same window run in process (each extension then runs
     # only when the planner takes its result: the latest any result can come back)
@@ -111,12 +121,7 @@ def test_a_windowed_build_does_not_depend_on_when_results_come_back(tmp_path, mo
     tree, rep = build(sys_, opts)
     monkeypatch.setattr(parallel, "make_executor", lambda *a, **k: Executor())
     lazy, lazy_rep = build(sys_, opts)
-    a, b = _arrays(tree, tmp_path, "procs"), _arrays(lazy, tmp_path, "lazy")
-    assert a.keys() == b.keys() and len(a["piece_table"]) > 1
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0} == \
-        lazy_rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0}
+    _assert_same_build(tree, rep, lazy, lazy_rep, tmp_path)
 
 
 def test_a_falsifying_build_shares_its_rollouts_with_idle_workers_and_grows_the_same_tree(tmp_path, monkeypatch):
@@ -138,9 +143,4 @@ def test_a_falsifying_build_shares_its_rollouts_with_idle_workers_and_grows_the_
     assert rep.samples_inside > 0 and max(helpers) >= 1     # some blocks were shared
     monkeypatch.setattr(parallel, "make_executor", lambda *a, **k: Executor())
     lazy, lazy_rep = build(sys_, opts)
-    a, b = _arrays(tree, tmp_path, "procs"), _arrays(lazy, tmp_path, "lazy")
-    assert a.keys() == b.keys() and len(a["piece_table"]) > 1
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0} == \
-        lazy_rep.to_json() | {"wall_time_s": 0, "time_breakdown_s": 0}
+    _assert_same_build(tree, rep, lazy, lazy_rep, tmp_path)
