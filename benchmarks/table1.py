@@ -185,7 +185,8 @@ def main() -> None:
     notes = [f"- {r['system']} / {r['verifier']}: {r['not_run']}" for r in rows if r.get("not_run")]
     notes += [f"- {r['system']} / {r['verifier']}: evaluated on {r['eval_samples']} states"
               for r in rows if r.get("eval_samples") not in (None, samples)]
-    notes += [f"- {r['system']} / {r['verifier']}: built with {r['workers']} workers"
+    notes += [f"- {r['system']} / {r['verifier']}: built with {r['workers']} workers (its trajopt and verify "
+              f"shares are of the workers' time over the wall time, up to {100 * r['workers']} %)"
               for r in rows if (r.get("workers") or 1) > 1]
     if notes:
         lines += ["", "Notes:"] + notes

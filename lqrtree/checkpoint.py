@@ -29,12 +29,6 @@ class CheckpointError(ValueError):
     """No checkpoint to resume, an unreadable one, or one made with other options."""
 
 
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -51,8 +45,7 @@ def _options_json(opts) -> dict:
 def write_checkpoint(out: str, tree, opts, state) -> None:
     """Write ``out/tree.npz`` and ``out/checkpoint.json`` (see the module's docstring)."""
     pending, final = os.path.join(out, PENDING), os.path.join(out, TREE)
-    tree.save(pending)
-    os.chmod(pending, _umask_mode())
+    tree.save(pending)                        # with the umask's permissions
     record = {"format": FORMAT, "format_version": FORMAT_VERSION, "system": tree.system.name,
               "options": _options_json(opts), "nodes": tree.n_nodes, "tree_sha256": _sha256(pending),
               "state": state.to_json()}

@@ -109,6 +109,20 @@ def test_save_is_atomic(small_pendulum_tree, tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["tree.npz"]  # no temporary left behind
 
 
+def test_save_gives_the_umask_permissions(small_pendulum_tree, tmp_path):
+    # the Python API's files as the CLI's: readable by a group sharing a results folder
+    tree, _, _ = small_pendulum_tree
+    old = os.umask(0o022)
+    try:
+        tree.save(tmp_path / "a.npz")
+        os.umask(0o027)
+        tree.save(tmp_path / "b.npz")
+    finally:
+        os.umask(old)
+    assert os.stat(tmp_path / "a.npz").st_mode & 0o777 == 0o644
+    assert os.stat(tmp_path / "b.npz").st_mode & 0o777 == 0o640
+
+
 # ---- the tree remembers its system ------------------------------------------------------------
 def _custom_trees():
     """A tree of a non-default model of each kind: a short pendulum build, the cart-pole's goal,
