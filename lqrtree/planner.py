@@ -576,6 +576,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     opts = opts or BuildOptions()
     get_verifier(opts.verifier)          # an unknown name is an error before any work
     lag = window(opts)
+    t_start = time.perf_counter()        # the report's wall time counts the workers' start too
     if stop is None:
         stop = StopCondition.after(opts.time_limit_s)
     from .parallel import make_executor
@@ -585,7 +586,8 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     # the workers start (imports, ~1 s each) while this process makes the goal or reads its state
     pool.warm(block=False)
     try:
-        run = _Run.resumed(sys, opts, *resume) if resume is not None else _Run.fresh(sys, opts, goal)
+        run = (_Run.resumed(sys, opts, *resume, t_start=t_start) if resume is not None
+               else _Run.fresh(sys, opts, goal, t_start=t_start))
     except BaseException:
         if own_pool:
             pool.close()
@@ -715,8 +717,8 @@ class _Run:
         self._tree_snap = None           #: ((tree, version), the shared tree then)
 
     @classmethod
-    def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None) -> "_Run":
-        t_start = time.perf_counter()
+    def fresh(cls, sys: System, opts: BuildOptions, goal: Tree | None, t_start: float | None = None) -> "_Run":
+        t_start = time.perf_counter() if t_start is None else t_start
         rep = BuildReport(sys.name, opts.verifier, opts.seed)
         tv = time.perf_counter()
         if goal is not None:
@@ -727,12 +729,14 @@ class _Run:
         return cls(sys, opts, tree, rep, np.random.default_rng(opts.seed), 0, deque(), t_start)
 
     @classmethod
-    def resumed(cls, sys: System, opts: BuildOptions, tree: Tree, state: BuildState) -> "_Run":
+    def resumed(cls, sys: System, opts: BuildOptions, tree: Tree, state: BuildState,
+                t_start: float | None = None) -> "_Run":
         rng = np.random.default_rng(opts.seed)
         rep = _report_from(state.report)
         rng.bit_generator.state = state.rng_state
         queue = deque((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
-        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, time.perf_counter() - rep.wall_time_s,
+        t_start = time.perf_counter() if t_start is None else t_start
+        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, t_start - rep.wall_time_s,
                    replay=[list(r) for r in state.replay])
 
     # ---- checkpoints --------------------------------------------------------------------------
