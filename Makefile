@@ -9,7 +9,7 @@ OUT ?= out
 SYSTEM ?= compass-gait
 BUILD_ARGS ?= --time-limit 600 --workers 2
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test test-slow clean
 
 # optional extras to install: `make setup EXTRAS=test,cluster` adds Ray (--executor ray)
 EXTRAS ?= test
@@ -33,6 +33,9 @@ demo: setup
 # two test processes (CI has two cores); tests/conftest.py groups them by module
 test: setup
 	$(BIN)/python -m pytest -n 2 --dist loadgroup
+
+test-slow: setup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m slow
 
 clean:
 	rm -rf $(OUT)

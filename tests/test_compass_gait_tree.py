@@ -247,6 +247,7 @@ def test_sos_jump_bound_holds_and_is_tight_through_the_strike(walker, goal):
     assert sos_jump_bound(walker, x0[len(x0) // 2], S[len(x0) // 2], 1e-3, x0[0], S[0], opt) == 0.0
 
 
+@pytest.mark.slow           # 240 s on a 2-core machine: 85 return maps by scipy's DOP853 at 1e-11
 def test_sos_certifies_the_cycles_return_map_at_the_core_level(walker, goal):
     """The core's post-impact slice on the guard, through one step of the continuous closed loop
     and the strike: the SoS bound on V over its image is below the core's level, and the true
