@@ -583,8 +583,9 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     own_pool = pool is None
     if own_pool:
         pool = make_executor(opts.workers, executor, address)
-    # the workers start (imports, ~1 s each) while this process makes the goal or reads its state
-    pool.warm(block=False)
+        # the workers start (imports, ~1 s each) while this process makes the goal or reads its
+        # state (a pool passed in is the caller's to warm)
+        pool.warm(block=False)
     try:
         run = (_Run.resumed(sys, opts, *resume, t_start=t_start) if resume is not None
                else _Run.fresh(sys, opts, goal, t_start=t_start))

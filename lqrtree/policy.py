@@ -146,7 +146,7 @@ class BatchPolicy:
         """:meth:`compiled_rollout` of a tree without impacts: the compiled loop
         (kernels.fixed_point_rollout_kernel) between the steps at which a loop looks up again,
         those steps by :meth:`_call_fixed_point`'s numpy rest and simulate's step."""
-        from .simulation import _rk4
+        from .simulation import _rk4, freeze_falls
         B, n, m = len(x0), self.sys.n, self.sys.m
         steps = int(round(duration / dt))
         T = t0 + dt * np.arange(steps + 1)
@@ -159,11 +159,11 @@ class BatchPolicy:
         new = self.piece < 0
         if steps and new.any():                      # the first call's entry
             self._enter(new, np.full(B, T[0]), np.ascontiguousarray(xs[:, 0]))
+        self.last_lookup = np.ascontiguousarray(self.last_lookup, dtype=float)   # updated in place
+        self.committed = np.ascontiguousarray(self.committed, dtype=bool)
         limit = 1.0 + self.relookup_margin
         k = 0
         while k < steps:
-            self.last_lookup = np.ascontiguousarray(self.last_lookup, dtype=float)
-            self.committed = np.ascontiguousarray(self.committed, dtype=bool)
             k, u, outside = self._fixed_point_run(
                 k, steps, dt, T, xs, us, fallen, stop_on_fall, self.piece, self.offset,
                 self.relookup, self.last_lookup, self.relookup_period_s, self.stay, self.committed,
@@ -171,17 +171,8 @@ class BatchPolicy:
             if k >= steps:
                 break
             t, X = np.full(B, T[k]), np.ascontiguousarray(xs[:, k])
-            idx = self._reenter(outside, t, X)
-            if len(idx):
-                u[idx] = self._compiled_call(t[idx], np.ascontiguousarray(X[idx]), self.piece[idx],
-                                             self.offset[idx], hand_over=False)[0]
-            us[:, k] = u
-            x = _rk4(self.sys, X, u, dt)
-            bad = ~np.all(np.isfinite(x), axis=1) | self.sys.fallen(x)
-            if stop_on_fall:
-                x[bad | fallen] = xs[bad | fallen, k]
-            fallen |= bad
-            xs[:, k + 1] = x
+            us[:, k] = u = self._look_up_again(u, outside, t, X)
+            xs[:, k + 1] = freeze_falls(self.sys, _rk4(self.sys, X, u, dt), xs[:, k], fallen, stop_on_fall)
             k += 1
         us[:, -1] = us[:, -2] if steps else 0.0
         return T, xs, us, np.zeros(B, dtype=int), fallen, [[] for _ in range(B)]
@@ -395,6 +386,11 @@ class BatchPolicy:
         if new.any():
             self._enter(new, t, X)
         u, outside = self._compiled_call(t, X, self.piece, self.offset, limit=1.0 + self.relookup_margin)
+        return self._look_up_again(u, outside, t, X)
+
+    def _look_up_again(self, u: np.ndarray, outside: np.ndarray, t, X: np.ndarray) -> np.ndarray:
+        """The inputs ``u`` of a compiled call with the loops that left their funnel looked up
+        again (:meth:`_reenter`) and their inputs made on the funnel found."""
         idx = self._reenter(outside, t, X)
         if len(idx):
             u[idx] = self._compiled_call(t[idx], np.ascontiguousarray(X[idx]), self.piece[idx],

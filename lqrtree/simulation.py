@@ -90,6 +90,17 @@ def _step_hybrid(sys: System, x: np.ndarray, u: np.ndarray, dt: float):
     return xn, hit, frac
 
 
+def freeze_falls(sys: System, x: np.ndarray, before: np.ndarray, fallen: np.ndarray,
+                 stop_on_fall: bool) -> np.ndarray:
+    """The states after a step: loops that fell (a fall or a non-finite state) now or before keep
+    their state from ``before`` when ``stop_on_fall``; ``fallen`` is updated in place."""
+    bad = ~np.all(np.isfinite(x), axis=1) | sys.fallen(x)
+    if stop_on_fall:
+        x[bad | fallen] = before[bad | fallen]
+    fallen |= bad
+    return x
+
+
 def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0.01, *,
              sigma: float = 0.0, rng: np.random.Generator | None = None, t0: float = 0.0,
              stop_on_fall: bool = True) -> Rollout:
@@ -126,11 +137,7 @@ def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0
             x = _rk4(sys, x, u, dt)
         if sigma > 0:
             x[:, vel] += sigma * np.sqrt(dt) * rng.standard_normal((B, int(vel.sum())))
-        bad = ~np.all(np.isfinite(x), axis=1) | sys.fallen(x)
-        if stop_on_fall:
-            x[bad | fallen] = xs[bad | fallen, k]      # freeze fallen rollouts
-        fallen |= bad
-        xs[:, k + 1] = x
+        xs[:, k + 1] = freeze_falls(sys, x, xs[:, k], fallen, stop_on_fall)
     us[:, -1] = us[:, -2] if steps else 0.0
     return Rollout(T, xs, us, impacts, fallen, times)
 
