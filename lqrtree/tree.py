@@ -127,15 +127,18 @@ class Tree(Chain):
 
 
 def load(path: str | os.PathLike) -> Tree:
-    """Load a tree file (or a directory holding tree.npz); never executes code from it."""
+    """Load a tree file (or a directory holding tree.npz); never executes code from it.  Every
+    array and metadata entry the tree uses is checked (:mod:`lqrtree.treefile`), so a file from
+    elsewhere either loads into a tree whose policy and queries work or fails here with one
+    :class:`TreeFileError` naming the file."""
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, "tree.npz")
     data, meta = treefile.read(path)
     try:
         system = _system(meta)
-        pieces = treefile.pieces_of(data, system.n, system.m)
-        goal = _goal(data, meta, pieces)
+        pieces = treefile.pieces_of(data, system)
+        goal = _goal(data, meta, pieces, system)
     except KeyError as exc:
         raise TreeFileError(f"{path}: missing entry {exc}") from None
     except ValueError as exc:            # TreeFileError included: name the file
@@ -144,29 +147,30 @@ def load(path: str | os.PathLike) -> Tree:
     drop = ("format", "format_version", "goal", "goal_core_level", "goal_transverse", *flags)
     tree = Tree(system, pieces, {k: v for k, v in meta.items() if k not in drop}, goal)
     tree.by_cost, tree.commit = flags[_BY_COST[0]], flags[_COMMIT[0]]
+    if not tree.horizon() <= treefile.MAX_SECONDS:     # tgo along the links, the goal's settling
+        raise TreeFileError(f"{path}: its loops would take {tree.horizon():.3g} s to reach the goal and "
+                            f"settle; no tree takes over {treefile.MAX_SECONDS:g} s")
     return tree
 
 
-def _goal(data: dict, meta: dict, pieces: list[Piece]) -> Goal:
-    """The goal the file's first piece stands for, with what the file stores beside it."""
-    info = meta.get("goal") if isinstance(meta.get("goal"), dict) else {}
+def _goal(data: dict, meta: dict, pieces: list[Piece], system: System) -> Goal:
+    """The goal the file's first piece stands for, with what the file stores beside it (its
+    arrays checked as the pieces' are: the core's form definite, the transverse frame sound)."""
+    info = meta.get("goal", {})
     first = pieces[0]
     if first.stationary:
         return FixedPointGoal.of_piece(first, info)
+    G = len(first.sol.t)
     if "tv_t" in data:
-        basin = basin_from_arrays(data, meta.get("goal_transverse", {}))
-        if len(basin.core.frame.t) != len(first.sol.t):
-            raise TreeFileError("the goal's transverse funnel is malformed")
-        return TransverseGoal(first.sol, first.rho, basin, info)
+        arrays = treefile.transverse_arrays(data, system.n, system.m, G)
+        return TransverseGoal(first.sol, first.rho, basin_from_arrays(arrays, meta.get("goal_transverse", {})), info)
     core = None
     if "goal_core_S" in data:
-        n = first.sol.S.shape[1]
-        cS, cl = data["goal_core_S"], meta.get("goal_core_level")
-        if (cS.shape != (len(first.sol.t), n, n) or not np.issubdtype(cS.dtype, np.floating)
-                or not np.all(np.isfinite(cS)) or isinstance(cl, bool)
-                or not isinstance(cl, (int, float)) or not cl > 0):
-            raise TreeFileError("the goal's core is malformed")
-        core = (cS, float(cl))
+        if "goal_core_level" not in meta:
+            raise TreeFileError("the goal's core has no level (metadata 'goal_core_level')")
+        cS = treefile.floats(data, "goal_core_S", (G, system.n, system.n))
+        treefile.check_forms(cS, "the goal's core form 'goal_core_S'")
+        core = (cS, float(meta["goal_core_level"]))
     return CycleGoal(first.sol, first.rho, core, info)
 
 
@@ -175,8 +179,6 @@ def _system(meta: dict) -> System:
     written before parameters were stored hold the defaults)."""
     name, params = meta["system"], meta.get("system_params", {})
     try:
-        if not isinstance(params, dict):
-            raise ValueError(f"parameters must be a mapping, got {type(params).__name__}")
         return get_system(name, **params)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, KeyError) as exc:
         raise TreeFileError(f"system {name!r} cannot be rebuilt: {exc}") from None

@@ -5,13 +5,24 @@ Arrays: the flat rows of every piece (``t, x0, u0, xd0, S, Sdot, K, rho``; :clas
 ``offsets`` (first row of each piece), ``piece_table`` (per piece: node, next piece, next index,
 impact, stationary) and the goal's own arrays (:meth:`lqrtree.goal.Goal.arrays`); ``metadata``:
 the system's name and parameters, the build's options and report, the goal's information.
+
+Reading checks everything the policy will lean on (docs/method.md, "Files"), because a file may
+come from anywhere: a NaN, a non-definite form, a grid whose time runs backwards or a link out of
+the table would otherwise surface as a NaN input, a LinAlgError or an IndexError deep in a
+rollout, or as a compiled kernel reading past an array.  Every failure is one
+:class:`TreeFileError` in our words (numpy's would tell a user to allow pickles).
 """
 from __future__ import annotations
 
 import json
+import lzma
+import math
 import os
+import struct
 import tempfile
+import warnings
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -21,6 +32,23 @@ from .control import GridSolution
 
 FORMAT = "lqrtree-tree"
 FORMAT_VERSION = 1
+#: the largest magnitude of a stored number, and the inverse of the smallest positive scale or
+#: eigenvalue of a form: no build writes one near it, and products of up to six such numbers (a
+#: quadratic form of scaled deviations, a level over an eigenvalue) stay finite in float64
+LIMIT = 1e50
+#: a form is definite when its least eigenvalue exceeds this fraction of its largest (eigvalsh
+#: is exact to ~1e-16 of the largest; a walker's forms are conditioned up to ~1e9)
+DEFINITE = 1e-13
+#: a form is symmetric when S - S' is within this fraction of its largest entry (ours: exactly)
+SYMMETRIC = 1e-8
+#: a piece's grid is uniform when its steps agree to this fraction (the tracking law reads the
+#: step as (t_end - t_0) / (rows - 1); ours agree to ~1e-14)
+UNIFORM = 1e-6
+#: the most bytes of arrays a file may unpack to (a 1000-node walker tree is ~20 MB)
+MAX_BYTES = 1 << 33
+#: the largest time on a grid, and the longest a tree's closed loops may take to reach the goal
+#: and keep its promise [s]: segments last seconds, and evaluate's and entry's rollouts run that long
+MAX_SECONDS = 1e4
 
 
 class TreeFileError(ValueError):
@@ -62,72 +90,255 @@ def write(path: str, pieces: list[Piece], flat, meta: dict, extra: dict) -> None
         raise
 
 
+# ---- reading ------------------------------------------------------------------------------------
+#: what the zip layer raises on a damaged archive or member
+_DAMAGE = (zipfile.BadZipFile, OSError, EOFError, ValueError, TypeError, KeyError, struct.error, zlib.error,
+           lzma.LZMAError, NotImplementedError, RuntimeError, OverflowError, MemoryError)
+
+
 def read(path: str) -> tuple[dict, dict]:
-    """(arrays, metadata) of the tree file at ``path``, the metadata's format checked."""
+    """(arrays, metadata) of the tree file at ``path``: its members read as plain arrays (never
+    unpickled), the metadata's format, version and value types checked (:func:`check_meta`)."""
     if not os.path.isfile(path):
         raise TreeFileError(f"no tree file at {path}")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-        raise TreeFileError(f"{path} is not a readable tree file ({type(exc).__name__}: {exc})") from None
+        with zipfile.ZipFile(path) as zf:
+            data = _members(path, zf)
+    except TreeFileError:
+        raise
+    except _DAMAGE:
+        raise TreeFileError(f"{path} is not a readable tree file (not an .npz archive, or one cut "
+                            "short or damaged)") from None
+    raw = data.get("metadata")
     try:
-        meta = json.loads(bytes(data["metadata"]).decode())
-    except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+        if raw is None or raw.dtype != np.uint8 or raw.ndim != 1:
+            raise ValueError
+        meta = json.loads(raw.tobytes().decode("utf-8"))
+    except (ValueError, RecursionError):        # UnicodeDecodeError and JSONDecodeError included
         raise TreeFileError(f"{path} has no valid lqrtree metadata") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise TreeFileError(f"{path} is not an lqrtree tree file")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise TreeFileError(f"{path} has tree format version {meta.get('format_version')}, "
-                            f"this lqrtree reads version {FORMAT_VERSION}")
+    version = meta.get("format_version")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise TreeFileError(f"{path} has tree format version {version!r:.20}, this lqrtree reads "
+                            f"version {FORMAT_VERSION}")
+    try:
+        check_meta(meta)
+    except TreeFileError as exc:
+        raise TreeFileError(f"{path}: {exc}") from None
     return data, meta
 
 
-def pieces_of(data: dict, n: int, m: int) -> list[Piece]:
-    """The pieces stored in ``data`` for a system of n states and m inputs, every array checked."""
-    offs = array(data, "offsets", np.integer, (None,))
-    if len(offs) < 2 or offs[0] != 0 or np.any(np.diff(offs) < 1):
-        raise TreeFileError("piece offsets are malformed")
-    table = array(data, "piece_table", np.integer, (len(offs) - 1, 5))
-    G = int(offs[-1])
-    shapes = {"t": (G,), "x0": (G, n), "u0": (G, m), "xd0": (G, n), "S": (G, n, n),
-              "Sdot": (G, n, n), "K": (G, m, n), "rho": (G,)}
-    for k, shp in shapes.items():
-        array(data, k, np.floating, shp)
-    check_links(table, np.diff(offs))
-    pieces = []
-    for i, (node, nxt, nidx, imp, stat) in enumerate(table):
-        a, b = offs[i], offs[i + 1]
-        sol = GridSolution(*(data[k][a:b] for k in PIECE_FIELDS))
-        pieces.append(Piece(sol, data["rho"][a:b], int(node), int(nxt), int(nidx), bool(imp), bool(stat)))
-    return pieces
+def _members(path: str, zf: zipfile.ZipFile) -> dict:
+    """Every member of the archive as an array (np.load's format read by hand: the header's
+    shape and dtype are checked against the member's size before anything is allocated, and a
+    dtype that holds Python objects is refused before its bytes are read)."""
+    data, total = {}, 0
+    for info in zf.infolist():
+        key = info.filename[:-4] if info.filename.endswith(".npy") else None
+        if not key or key in data:
+            raise TreeFileError(f"{path} holds an entry {info.filename!r} that is not one plain array")
+        total += info.file_size
+        if total > MAX_BYTES:
+            raise TreeFileError(f"{path} unpacks to more than {MAX_BYTES >> 30} GiB: no tree is that large")
+        with zf.open(info) as fh:
+            data[key] = _array(path, key, fh, info.file_size)
+    return data
 
 
-def array(data: dict, key: str, kind, shape: tuple) -> np.ndarray:
-    """data[key], checked: numeric of ``kind``, of ``shape`` (None: any length) and finite."""
+def _array(path: str, key: str, fh, size: int) -> np.ndarray:
+    fmt = np.lib.format
+    version = fmt.read_magic(fh)
+    if version not in ((1, 0), (2, 0)):
+        raise ValueError(version)
+    header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")      # its warning of a Python 2 header: none of ours
+            shape, fortran, dtype = header(fh)
+    except Exception:           # numpy's header parser: ValueError, SyntaxError, tokenize's TokenError
+        raise ValueError("array header") from None
+    if dtype.hasobject:
+        raise TreeFileError(f"{path}: entry {key!r} holds Python objects (a pickle); a tree file "
+                            "holds plain arrays only, and this one is not loaded")
+    count = math.prod(shape)
+    nbytes = count * dtype.itemsize
+    if min(shape, default=0) < 0 or fh.tell() + nbytes != size:
+        raise ValueError(size)
+    buf = fh.read(nbytes)
+    if len(buf) != nbytes or fh.read(1):      # reading to the end checks the member's CRC
+        raise ValueError(size)
+    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape, order="F" if fortran else "C").copy()
+
+
+def check_meta(meta: dict) -> None:
+    """The types of the metadata's entries that loading, the policy and the CLI read (values
+    they hand on, such as the system's parameters, are checked where they are used)."""
+    kinds = {"version": str, "system": str, "system_params": dict, "goal": dict, "goal_transverse": dict,
+             "build_options": dict, "build_report": dict, "system_description": dict}
+    for key, kind in kinds.items():
+        if key in meta and not isinstance(meta[key], kind):
+            raise TreeFileError(f"metadata {key!r} must be a {'mapping' if kind is dict else 'string'}, "
+                                f"got {type(meta[key]).__name__}")
+    if "system" not in meta:
+        raise TreeFileError("metadata names no system")
+    for key, value in meta.get("system_params", {}).items():
+        if not _array_like(value):
+            raise TreeFileError(f"metadata 'system_params' entry {key!r} must be a number, an array of "
+                                "numbers or a region of them")
+    for key, value in meta.get("goal_transverse", {}).items():
+        if not isinstance(value, dict):
+            raise TreeFileError(f"metadata 'goal_transverse' entry {key!r} must be a mapping")
+    if "goal_core_level" in meta:
+        number(meta["goal_core_level"], "metadata 'goal_core_level'", positive=True)
+    info = meta.get("goal", {})
+    if "period_s" in info:
+        number(info["period_s"], "the goal's period_s", positive=True)
+    basin = info.get("basin")
+    if isinstance(basin, dict) and "periods" in basin:
+        p = basin["periods"]
+        if type(p) is not int or not 0 <= p <= 10 ** 6:
+            raise TreeFileError(f"the goal's basin periods must be a whole number 0..1000000, got {p!r}")
+
+
+def _array_like(v, region: bool = True) -> bool:
+    """A list that is a rectangular array of numbers, or (once) a mapping of such lists and
+    scalars; scalars pass (the system checks its own numbers, with its own names for them)."""
+    if isinstance(v, dict):
+        return region and all(_array_like(x, False) for x in v.values())
+    if isinstance(v, list):
+        try:
+            np.array(v, dtype=float)
+        except (ValueError, TypeError, OverflowError):
+            return False
+    return True
+
+
+def number(v, what: str, positive: bool = False) -> float:
+    """A JSON number that is finite (and > 0 where ``positive``), within LIMIT."""
+    if type(v) not in (int, float) or not abs(v) <= LIMIT or (positive and not v > 0):
+        raise TreeFileError(f"{what} must be a finite {'positive ' if positive else ''}number, got {v!r}")
+    return float(v)
+
+
+# ---- arrays ---------------------------------------------------------------------------------------
+def floats(data: dict, key: str, shape: tuple) -> np.ndarray:
+    """data[key] as float64, checked: floating point, of ``shape`` (None: any length), every
+    value finite and within LIMIT."""
     a = data[key]
-    if (not np.issubdtype(a.dtype, kind) or a.ndim != len(shape)
-            or any(s is not None and s != d for s, d in zip(shape, a.shape))
-            or not np.all(np.isfinite(a))):
+    if not np.issubdtype(a.dtype, np.floating) or not _shaped(a, shape):
         raise TreeFileError(f"array {key!r} is malformed (dtype {a.dtype}, shape {a.shape})")
+    with np.errstate(over="ignore"):
+        a = a.astype(np.float64)               # float16/32 widened, float128 narrowed (to inf if huge)
+    if not np.all(np.abs(a) <= LIMIT):
+        raise TreeFileError(f"array {key!r} holds a value that is NaN, infinite or beyond {LIMIT:g}")
     return a
 
 
-def check_links(table: np.ndarray, lengths: np.ndarray) -> None:
-    """Piece links that every query can follow: nodes numbered from the goal (0) in the order
-    they were added, each piece handing over to an existing row of an older node (or of a later
-    piece of its own node), flags 0 or 1.  A link out of the table, or one that loops, would
-    otherwise surface as an IndexError or a wrong time-to-go deep in the policy."""
+def ints(data: dict, key: str, shape: tuple) -> np.ndarray:
+    """data[key] as int64, checked: integer, of ``shape``, within int64."""
+    a = data[key]
+    if (not np.issubdtype(a.dtype, np.integer) or not _shaped(a, shape)
+            or (a.dtype == np.uint64 and a.size and a.max() > np.iinfo(np.int64).max)):
+        raise TreeFileError(f"array {key!r} is malformed (dtype {a.dtype}, shape {a.shape})")
+    return a.astype(np.int64)
+
+
+def _shaped(a: np.ndarray, shape: tuple) -> bool:
+    return a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape))
+
+
+def check_forms(S: np.ndarray, what: str, definite: np.ndarray | None = None) -> None:
+    """Forms S (R, k, k) symmetric and positive definite on the rows ``definite`` (default all),
+    nonsingular on the others (every row's inverse gives its funnel slice's bounding box), to
+    working precision: every eigenvalue's magnitude above DEFINITE times the largest and 1/LIMIT."""
+    if not len(S):
+        return
+    scale = np.abs(S).max(axis=(1, 2))
+    if np.any(np.abs(S - np.swapaxes(S, 1, 2)).max(axis=(1, 2)) > SYMMETRIC * scale):
+        raise TreeFileError(f"{what} is not symmetric")
+    ev = np.linalg.eigvalsh(S)
+    floor = np.maximum(DEFINITE * np.abs(ev).max(axis=1), 1 / LIMIT)
+    pd = ev[:, 0] > floor
+    ok = pd if definite is None else np.where(definite, pd, np.abs(ev).min(axis=1) > floor)
+    if not np.all(ok):
+        k = int(np.argmin(ok))
+        raise TreeFileError(f"{what} is not positive definite (row {k})" if definite is None or definite[k]
+                            else f"{what} is singular (row {k})")
+
+
+def check_grid(t: np.ndarray, what: str, offsets: np.ndarray | None = None) -> None:
+    """Each piece's grid (rows ``offsets[i]:offsets[i+1]``; default one piece) increasing in
+    equal steps, its times within MAX_SECONDS (vectorised: a tree has thousands of pieces)."""
+    offs = np.array([0, len(t)]) if offsets is None else offsets
+    first, last = offs[:-1], offs[1:] - 1
+    d = np.diff(t)
+    inner = np.ones(len(d), dtype=bool)
+    inner[last[:-1]] = False                    # the steps from one piece to the next
+    lo = np.minimum.reduceat(np.where(inner, d, np.inf), first)
+    hi = np.maximum.reduceat(np.where(inner, d, -np.inf), first)
+    mean = (t[last] - t[first]) / (last - first)
+    bad = ~((lo > 0) & (hi - lo <= UNIFORM * mean))
+    if np.any(bad):
+        where = what if offsets is None else f"{what} {int(np.argmax(bad))}"
+        raise TreeFileError(f"{where}: its grid's times must increase in equal steps")
+    if not np.all(np.abs(t) <= MAX_SECONDS):
+        raise TreeFileError(f"{what}: times beyond {MAX_SECONDS:g} s")
+
+
+def pieces_of(data: dict, system) -> list[Piece]:
+    """The pieces stored in ``data`` for ``system``, every array checked: shapes against its n
+    states and m inputs, finite values, each piece's grid, the forms S (definite where rho > 0),
+    rho >= 0, and the piece table's links (:func:`check_links`)."""
+    n, m = system.n, system.m
+    offs = ints(data, "offsets", (None,))
+    if len(offs) < 2 or offs[0] != 0 or np.any(np.diff(offs) < 2):
+        raise TreeFileError("piece offsets are malformed (pieces of at least two rows, in order)")
+    table = ints(data, "piece_table", (len(offs) - 1, 5))
+    G = int(offs[-1])
+    shapes = {"t": (G,), "x0": (G, n), "u0": (G, m), "xd0": (G, n), "S": (G, n, n),
+              "Sdot": (G, n, n), "K": (G, m, n), "rho": (G,)}
+    a = {k: floats(data, k, shp) for k, shp in shapes.items()}
+    check_links(table, np.diff(offs), stationary_goal=system.x_goal is not None, impacts=bool(system.hybrid))
+    check_grid(a["t"], "piece", offs)
+    if np.any(a["rho"] < 0):
+        raise TreeFileError("array 'rho' holds a negative funnel level")
+    if not np.all(a["rho"][:offs[1]] > 0):
+        raise TreeFileError("the goal's piece must have a funnel (rho > 0) on every row")
+    check_forms(a["S"], "array 'S'", a["rho"] > 0)
+    pieces = []
+    for i, (node, nxt, nidx, imp, stat) in enumerate(table):
+        lo, hi = offs[i], offs[i + 1]
+        sol = GridSolution(*(a[k][lo:hi] for k in PIECE_FIELDS))
+        pieces.append(Piece(sol, a["rho"][lo:hi], int(node), int(nxt), int(nidx), bool(imp), bool(stat)))
+    return pieces
+
+
+def check_links(table: np.ndarray, lengths: np.ndarray, stationary_goal: bool | None = None,
+                impacts: bool = True) -> None:
+    """Piece links that every query can follow: the goal (node 0) the first piece alone and
+    handing over to itself, stationary exactly when the system's goal is a fixed point
+    (``stationary_goal``; None: either); branch nodes numbered in the order they were added,
+    each piece handing over to an existing row of an older node (or of a later piece of its own
+    node); flags 0 or 1, impacts only where the system has them.  A link out of the table, or one
+    that loops, would otherwise surface as an IndexError or a wrong time-to-go deep in the policy."""
     node, nxt, nidx, imp, stat = table.T
     P = len(table)
-    if node[0] != 0 or np.any(node < 0) or np.any(np.diff(node) < 0) or np.any(np.diff(node) > 1):
-        raise TreeFileError("piece table: nodes must count up from the goal (0) in order")
+    if node[0] != 0 or np.any(node[1:] < 1) or np.any(np.diff(node) < 0) or np.any(np.diff(node) > 1):
+        raise TreeFileError("piece table: nodes must count up from the goal (0, the first piece alone) in order")
     if np.any((imp != 0) & (imp != 1)) or np.any((stat != 0) & (stat != 1)):
         raise TreeFileError("piece table: impact and stationary flags must be 0 or 1")
+    if not impacts and np.any(imp != 0):
+        raise TreeFileError("piece table: impact flags on a system without impacts")
     if np.any(nxt < 0) or np.any(nxt >= P):
         raise TreeFileError(f"piece table: next_piece out of range 0..{P - 1}")
     if np.any(nidx < 0) or np.any(nidx >= lengths[nxt]):
         raise TreeFileError("piece table: next_index beyond the grid of its next piece")
+    if nxt[0] != 0:
+        raise TreeFileError("piece table: the goal's piece must hand over to itself")
+    if stationary_goal is not None and bool(stat[0]) != stationary_goal:
+        raise TreeFileError("piece table: the goal's piece must be stationary for a fixed point, "
+                            "and only then")
     branch = node > 0
     forward = (node[nxt] < node) | ((node[nxt] == node) & (nxt > np.arange(P)))
     if np.any(branch & ~forward):
@@ -135,3 +346,25 @@ def check_links(table: np.ndarray, lengths: np.ndarray) -> None:
                             "to a later piece of its own")
     if np.any(stat[branch] != 0):
         raise TreeFileError("piece table: only the goal's piece can be stationary")
+
+
+def transverse_arrays(data: dict, n: int, m: int, rows: int) -> dict:
+    """The phase-indexed goal's arrays (``tv_*``, :func:`lqrtree.funnels.transverse.basin_arrays`)
+    checked for a system of n states and m inputs on the goal piece's ``rows``: shapes, finite
+    values, the frame (its grid in equal steps, scales D >= 1/LIMIT, unit normals z and w with
+    z'w > -0.9 so that its rotation basis stays finite), the forms S and VS definite and the
+    levels >= 0.  Returns them as float64."""
+    G, p = rows, n - 1
+    shapes = {"t": (G,), "x0": (G, n), "xd0": (G, n), "u0": (G, m), "D": (n,), "z": (G, n), "zd": (G, n),
+              "w": (n,), "A": (G, p, p), "B": (G, p, m), "S": (G, p, p), "Sdot": (G, p, p), "K": (G, m, p),
+              "F": (p, p), "VS": (G, p, p), "VSdot": (G, p, p), "core_rho": (G,), "basin_rho": (G,)}
+    a = {f"tv_{k}": floats(data, f"tv_{k}", shp) for k, shp in shapes.items()}
+    check_grid(a["tv_t"], "the goal's transverse frame")
+    unit = lambda v: np.all(np.abs(np.linalg.norm(v, axis=-1) - 1) <= 1e-6)
+    if not (np.all(a["tv_D"] >= 1 / LIMIT) and unit(a["tv_z"]) and unit(a["tv_w"]) and np.all(a["tv_z"] @ a["tv_w"] > -0.9)):
+        raise TreeFileError("the goal's transverse frame is malformed (scales, normals)")
+    check_forms(a["tv_S"], "array 'tv_S'")
+    check_forms(a["tv_VS"], "array 'tv_VS'")
+    if np.any(a["tv_core_rho"] < 0) or np.any(a["tv_basin_rho"] < 0):
+        raise TreeFileError("the goal's transverse levels must be >= 0")
+    return a

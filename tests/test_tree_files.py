@@ -1,4 +1,5 @@
 """Tree files: plain arrays plus JSON, atomic writes, clean failures on bad files."""
+import io
 import json
 import os
 import zipfile
@@ -228,7 +229,7 @@ def test_bad_contents_of_a_valid_zip_are_tree_file_errors(small_pendulum_tree, t
              ({"rho": np.where(np.arange(G) == G // 2, np.nan, arrays["rho"])}, {}, "'rho'"),
              ({"offsets": arrays["offsets"][::-1]}, {}, "offsets"),
              ({}, {"system": "quadrotor"}, "unknown system 'quadrotor'"),
-             ({}, {"system": ["pendulum"]}, "unknown system"),
+             ({}, {"system": ["pendulum"]}, "'system' must be a string"),
              ({}, {"system_params": {"mass": -1.0}}, "mass must be a positive number"),
              ({}, {"system_params": {"mass": "heavy"}}, "mass must be a number"),
              ({}, {"system_params": {"wheels": 4}}, "unknown pendulum parameter"),
@@ -266,6 +267,101 @@ def test_a_pickled_payload_is_never_run(small_pendulum_tree, tmp_path):
     for key in ("extra", "rho"):                            # an extra entry, or in place of one
         p = tmp_path / f"evil_{key}.npz"
         np.savez(p, **dict(arrays, **{key: evil}))
-        with pytest.raises(TreeFileError, match="not a readable tree file"):
+        with pytest.raises(TreeFileError, match="Python objects"):
             load(p)
         assert not marker.exists()                          # ... and loading never ran it
+
+
+def _row_edits(arrays):
+    """(edit, the words of its error) of a pendulum tree's arrays: each a file the policy could
+    not run (a NaN input, a LinAlgError, a division by zero) that loading must refuse."""
+    G = len(arrays["rho"])
+    offs, table = arrays["offsets"], arrays["piece_table"]
+    r = int(offs[1]) + 3                                  # a row of the first branch
+    S = arrays["S"]
+
+    def at(key, row, value):
+        a = arrays[key].copy()
+        a[row] = value
+        return {key: a}
+    lo, hi = int(offs[1]), int(offs[2])
+    t_uneven = arrays["t"].copy()
+    t_uneven[lo:hi] *= 1 + 0.1 * np.linspace(0, 1, hi - lo)
+    t_flat = arrays["t"].copy()
+    t_flat[lo:hi] = 0.0
+    yield at("S", r, S[r] + np.triu(np.ones_like(S[r]), 1)), "'S' is not symmetric"
+    yield at("S", r, -S[r]), r"'S' is not positive definite \(row %d\)" % r
+    yield {**at("S", r, np.zeros_like(S[r])), **at("rho", r, 0.0)}, r"'S' is singular \(row %d\)" % r
+    yield at("S", r, S[r] * 1e-60), "not positive definite"
+    yield at("rho", r, -1.0), "negative funnel level"
+    yield at("rho", 0, 0.0), "the goal's piece must have a funnel"
+    yield at("x0", r, 1e60), "beyond 1e\\+50"
+    yield at("K", r, np.inf), "'K' holds a value that is NaN, infinite"
+    yield {"t": t_uneven}, "piece 1: its grid's times must increase in equal steps"
+    yield {"t": t_flat}, "piece 1: its grid's times must increase"
+    yield {"t": arrays["t"] + 2e4}, "times beyond 10000 s"
+    yield {"t": arrays["t"] * 4600}, "would take .* s to reach the goal"
+    yield {"u0": arrays["u0"].astype(np.int64)}, r"'u0' is malformed \(dtype int64"
+    yield {"K": arrays["K"].astype(complex)}, r"'K' is malformed \(dtype complex128"
+    yield {"offsets": np.array([0, 1, G])}, "pieces of at least two rows"
+    for col, value, needle in ((3, 1, "impact flags on a system without impacts"),
+                               (4, 0, "stationary for a fixed point"), (1, 1, "hand over to itself")):
+        t = table.copy()
+        t[0 if col != 3 else -1, col] = value
+        yield {"piece_table": t}, needle
+    t = table.copy()
+    t[1, 0] = 0
+    yield {"piece_table": t}, "the first piece alone"
+
+
+def _meta_edits(meta):
+    yield dict(meta, format_version=True), "format version True"
+    yield dict(meta, format_version=1.0), "format version 1.0"
+    yield dict(meta, goal=[]), "'goal' must be a mapping, got list"
+    yield dict(meta, build_report="done"), "'build_report' must be a mapping"
+    yield dict(meta, goal_core_level="x"), "'goal_core_level' must be a finite positive number"
+    yield dict(meta, goal={"period_s": -1.0}), "period_s must be a finite positive number"
+    yield dict(meta, goal={"basin": {"periods": 2.5}}), "basin periods must be a whole number"
+    yield dict(meta, goal_transverse={"frame": 3}), "'goal_transverse' entry 'frame' must be a mapping"
+    yield dict(meta, system_params={"Q": [[1, 2], [3]]}), "entry 'Q' must be a number, an array"
+    yield {k: v for k, v in meta.items() if k != "system"}, "names no system"
+
+
+def test_what_the_policy_leans_on_is_checked(small_pendulum_tree, tmp_path):
+    _, _, d = small_pendulum_tree
+    arrays, meta = _arrays_and_meta(os.path.join(d, "tree.npz"))
+    cases = [(dict(arrays, **edit), meta, needle) for edit, needle in _row_edits(arrays)]
+    cases += [(arrays, m, needle) for m, needle in _meta_edits(meta)]
+    for k, (arr, met, needle) in enumerate(cases):
+        p = _write(tmp_path / f"bad{k}.npz", arr, met)
+        with pytest.raises(TreeFileError, match=needle) as err:
+            load(p)
+        assert str(p) in str(err.value) and "\n" not in str(err.value)
+    # widened or narrowed floats are fine: the arrays are read as float64
+    back = load(_write(tmp_path / "f32.npz", dict(arrays, K=arrays["K"].astype(np.float32),
+                                                   S=arrays["S"].astype(np.longdouble)), meta))
+    assert back.flat().K.dtype == np.float64 and back.contains(np.array([np.pi, 0.0]))
+
+
+def test_foreign_files_get_our_words(tmp_path):
+    """numpy's message for a file it cannot read advises loading it "unsafely using the
+    allow_pickle= keyword": never to be shown for a tree file from elsewhere."""
+    bad = {"text.npz": b"hello\n", "random.npz": np.random.default_rng(0).bytes(2000), "empty.npz": b""}
+    buf = io.BytesIO()
+    np.save(buf, np.arange(3.0))
+    bad["plain.npz"] = buf.getvalue()                     # an .npy, not an .npz
+    for name, raw in bad.items():
+        p = tmp_path / name
+        p.write_bytes(raw)
+        with pytest.raises(TreeFileError) as err:
+            load(p)
+        assert str(err.value) == (f"{p} is not a readable tree file (not an .npz archive, or one cut "
+                                  "short or damaged)")
+    # an array header that claims ten billion rows is refused before anything is allocated
+    arrays = {"rho.npy": buf.getvalue().replace(b"(3,)", b"(10000000000,)")}
+    p = tmp_path / "liar.npz"
+    with zipfile.ZipFile(p, "w") as zf:
+        for k, v in arrays.items():
+            zf.writestr(k, v)
+    with pytest.raises(TreeFileError, match="not a readable tree file"):
+        load(p)
