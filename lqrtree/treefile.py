@@ -49,6 +49,8 @@ MAX_BYTES = 1 << 33
 #: the largest time on a grid, and the longest a tree's closed loops may take to reach the goal
 #: and keep its promise [s]: segments last seconds, and evaluate's and entry's rollouts run that long
 MAX_SECONDS = 1e4
+#: the shortest grid step [s]: the tracking law's row index, clock over step, must fit an integer
+MIN_STEP = 1e-9
 
 
 class TreeFileError(ValueError):
@@ -269,7 +271,8 @@ def check_forms(S: np.ndarray, what: str, definite: np.ndarray | None = None) ->
 
 def check_grid(t: np.ndarray, what: str, offsets: np.ndarray | None = None) -> None:
     """Each piece's grid (rows ``offsets[i]:offsets[i+1]``; default one piece) increasing in
-    equal steps, its times within MAX_SECONDS (vectorised: a tree has thousands of pieces)."""
+    equal steps of at least MIN_STEP, its times within MAX_SECONDS (vectorised: a tree has
+    thousands of pieces)."""
     offs = np.array([0, len(t)]) if offsets is None else offsets
     first, last = offs[:-1], offs[1:] - 1
     d = np.diff(t)
@@ -278,10 +281,10 @@ def check_grid(t: np.ndarray, what: str, offsets: np.ndarray | None = None) -> N
     lo = np.minimum.reduceat(np.where(inner, d, np.inf), first)
     hi = np.maximum.reduceat(np.where(inner, d, -np.inf), first)
     mean = (t[last] - t[first]) / (last - first)
-    bad = ~((lo > 0) & (hi - lo <= UNIFORM * mean))
+    bad = ~((lo >= MIN_STEP) & (hi - lo <= UNIFORM * mean))
     if np.any(bad):
         where = what if offsets is None else f"{what} {int(np.argmax(bad))}"
-        raise TreeFileError(f"{where}: its grid's times must increase in equal steps")
+        raise TreeFileError(f"{where}: its grid's times must increase in equal steps of {MIN_STEP:g} s or more")
     if not np.all(np.abs(t) <= MAX_SECONDS):
         raise TreeFileError(f"{what}: times beyond {MAX_SECONDS:g} s")
 

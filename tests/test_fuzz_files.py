@@ -174,7 +174,8 @@ def _form_mutations(arrays: dict, rng: np.random.Generator):
             for what, f in (("reversed", lambda t: t[::-1]), ("constant", lambda t: np.full_like(t, t[0])),
                             ("one time moved", lambda t: np.where(np.arange(len(t)) == len(t) // 2, t[0], t)),
                             ("uneven", lambda t: t * (1 + 0.1 * np.linspace(0, 1, len(t)))),
-                            ("scaled by 1e50", lambda t: t * 1e50), ("shifted by 1e6", lambda t: t + 1e6)):
+                            ("scaled by 1e50", lambda t: t * 1e50), ("scaled by 1e-40", lambda t: t * 1e-40),
+                            ("shifted by 1e6", lambda t: t + 1e6)):
                 b = arrays[k].copy()
                 b[lo:hi] = f(b[lo:hi])
                 yield f"{k}: piece {p} {what}", dict(arrays, **{k: b})

@@ -299,6 +299,7 @@ def _row_edits(arrays):
     yield at("K", r, np.inf), "'K' holds a value that is NaN, infinite"
     yield {"t": t_uneven}, "piece 1: its grid's times must increase in equal steps"
     yield {"t": t_flat}, "piece 1: its grid's times must increase"
+    yield {"t": arrays["t"] * 1e-12}, "in equal steps of 1e-09 s or more"  # t / step overflows an integer
     yield {"t": arrays["t"] + 2e4}, "times beyond 10000 s"
     yield {"t": arrays["t"] * 4600}, "would take .* s to reach the goal"
     yield {"u0": arrays["u0"].astype(np.int64)}, r"'u0' is malformed \(dtype int64"
