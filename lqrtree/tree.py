@@ -18,7 +18,7 @@ import numpy as np
 from . import treefile
 from .closedloop.chain import Chain, Piece
 from .funnels.transverse import basin_from_arrays
-from .goal import CycleGoal, FixedPointGoal, Goal, TransverseGoal
+from .goal import CycleGoal, FixedPointGoal, Goal, SectionGoal, TransverseGoal
 from .systems import System, get_system
 from .treefile import TreeFileError
 
@@ -164,6 +164,10 @@ def _goal(data: dict, meta: dict, pieces: list[Piece], system: System) -> Goal:
     if "tv_t" in data:
         arrays = treefile.transverse_arrays(data, system.n, system.m, G)
         return TransverseGoal(first.sol, first.rho, basin_from_arrays(arrays, meta.get("goal_transverse", {})), info)
+    if "sec_Q" in data:             # shapes and definiteness are the goal's to check
+        arrays = {k: treefile.floats(data, k, shape) for k, shape in
+                  (("sec_shape", (2,)), ("sec_D", (None,)), ("sec_W", (None, None)), ("sec_Q", (None, None)))}
+        return SectionGoal.from_arrays(system, first.sol, first.rho, arrays, info)
     core = None
     if "goal_core_S" in data:
         if "goal_core_level" not in meta:

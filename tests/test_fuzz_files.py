@@ -8,7 +8,8 @@ The trees are cheap on purpose (the whole module runs in well under a minute): a
 pendulum build, and the walker's gait from periodic collocation with its periodic TVLQR, as a goal
 by its clock (with a core and a two-piece branch through a strike) and as a phase-indexed goal
 whose frame and forms are built by hand (sections along the flow, identity forms: the arrays such
-a goal stores, not a certificate).
+a goal stores, not a certificate), and as a goal certified on its post-impact section (a
+hand-made set on it, likewise).
 """
 import io
 import json
@@ -22,12 +23,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from lqrtree.closedloop.chain import Piece
 from lqrtree.control import GridSolution
 from lqrtree.control.frame import TransverseFrame, unit
 from lqrtree.control.transverse import TransverseLQR
 from lqrtree.funnels.transverse import TransverseBasin, TransverseFunnel
-from lqrtree.goal import CycleGoal, TransverseGoal
+from lqrtree.funnels.levelset import LevelSet
+from lqrtree.goal import CycleGoal, SectionGoal, TransverseGoal
 from lqrtree.goal.gait import GaitOptions, find_limit_cycle
 from lqrtree.goal.riccati import periodic_tvlqr
 from lqrtree.planner import build, build_options
@@ -42,7 +43,7 @@ CASE_S = 10.0
 # ---- the trees ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    """{kind: path} of the three trees' files."""
+    """{kind: path} of the four trees' files."""
     d = tmp_path_factory.mktemp("fuzz")
     out = {}
     pend = get_system("pendulum")
@@ -59,6 +60,10 @@ def files(tmp_path_factory):
     out["walker"] = _save(clock, d / "walker.npz")
     out["transverse"] = _save(Tree(cg, goal=TransverseGoal(sol, np.full(G, 0.01), _basin(sol), {})),
                               d / "transverse.npz")
+    # a goal certified on its post-impact section: a hand-made set (the arrays, not a certificate)
+    D, W = CompassGait.REGION_MARGIN.astype(float), np.eye(cg.n)[:, 1:]
+    out["section"] = _save(Tree(cg, goal=SectionGoal(cg, sol, np.full(G, 0.01), LevelSet(np.eye(cg.n - 1), 2),
+                                                     D, W, 2, {})), d / "section.npz")
     with pytest.MonkeyPatch.context() as mp:
         _short_entry(mp)
         for path in out.values():      # the kernels compile here (a minute where numba's cache is
@@ -105,18 +110,11 @@ _WRONG = [None, [], {}, "x", 1, 1.5, True, float("nan"), float("inf"), -1, 0, 10
 
 
 def _dtype_variants(a: np.ndarray):
-    yield "int64", a.astype(np.int64) if np.all(np.isfinite(a)) else a.astype(np.float64).round()
-    yield "int8", a.astype(np.int8) if a.dtype.kind in "iub" else np.zeros(a.shape, np.int8)
-    yield "bool", a.astype(bool)
-    yield "float32", a.astype(np.float32)
-    with np.errstate(over="ignore"):
-        yield "float16", a.astype(np.float16)
-    yield "longdouble", a.astype(np.longdouble)
-    yield "complex", a.astype(np.complex128)
-    yield "str", a.astype(str)
-    yield "bytes", a.astype("S8")
-    yield "uint64", np.abs(a).astype(np.uint64) if a.dtype.kind in "iu" else a.astype(np.float64)
-    yield "datetime", np.zeros(a.shape, "datetime64[s]")
+    with np.errstate(over="ignore", invalid="ignore"):
+        for kind in (np.int64, np.int8, np.uint64, bool, np.float32, np.float16, np.longdouble,
+                     np.complex128, str, "S8"):
+            yield np.dtype(kind).name, a.astype(kind)
+    yield "datetime64", np.zeros(a.shape, "datetime64[s]")
 
 
 def _array_mutations(arrays: dict, rng: np.random.Generator):
@@ -365,7 +363,7 @@ def short_entry(monkeypatch):
     _short_entry(monkeypatch)
 
 
-@pytest.mark.parametrize("kind, seed", [("pendulum", 0), ("walker", 1), ("transverse", 2)])
+@pytest.mark.parametrize("kind, seed", [("pendulum", 0), ("walker", 1), ("transverse", 2), ("section", 3)])
 def test_no_mutated_file_crashes_the_policy(kind, seed, files, tmp_path, short_entry):
     cases = list(mutations(files[kind], seed))
     assert len(cases) >= 100
@@ -393,9 +391,10 @@ def _arrays_meta(path):
 
 def test_the_goals_own_arrays_are_checked(files, tmp_path):
     """A walker's core form and level, its goal's information, and a phase-indexed goal's frame,
-    forms and levels: each edit one the policy could not run, each refused with its words."""
+    forms and levels, a section goal's set: each edit one the policy could not run, each refused with its words."""
     clock, cm = _arrays_meta(files["walker"])
     tv, tm = _arrays_meta(files["transverse"])
+    sec, sm = _arrays_meta(files["section"])
     core = clock["goal_core_S"].copy()
     core[5] = -core[5]
     D = tv["tv_D"].copy()
@@ -422,14 +421,17 @@ def test_the_goals_own_arrays_are_checked(files, tmp_path):
              (dict(tv, tv_u0=tv["tv_u0"].astype(complex)), tm, r"'tv_u0' is malformed \(dtype complex128"),
              (dict(tv, tv_basin_rho=-tv["tv_basin_rho"]), tm, "transverse levels must be >= 0"),
              (dict(tv, tv_t=tvt), tm, "transverse frame: its grid's times must increase in equal steps"),
-             (tv, dict(tm, goal_transverse={"frame": []}), "'goal_transverse' entry 'frame' must be a mapping")]
+             (tv, dict(tm, goal_transverse={"frame": []}), "'goal_transverse' entry 'frame' must be a mapping"),
+             (dict(sec, sec_Q=-sec["sec_Q"]), sm, "the goal's section set is not a bounded set"),
+             (dict(sec, sec_W=sec["sec_W"][:, :2]), sm, "array 'sec_W' is malformed"),
+             (dict(sec, sec_D=sec["sec_D"].astype(str)), sm, r"'sec_D' is malformed \(dtype <U")]
     for k, (arrays, meta, needle) in enumerate(cases):
         p = tmp_path / f"bad{k}.npz"
         p.write_bytes(_npz(arrays, meta))
         with pytest.raises(TreeFileError, match=needle) as err:
             load(p)
         assert str(p) in str(err.value)
-    for arrays, meta in ((clock, cm), (tv, tm)):            # the files themselves load
+    for arrays, meta in ((clock, cm), (tv, tm), (sec, sm)):  # the files themselves load
         p = tmp_path / "good.npz"
         p.write_bytes(_npz(arrays, meta))
         assert load(p).goal.kind == "limit cycle"

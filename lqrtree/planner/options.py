@@ -30,6 +30,7 @@ class GoalFunnel(_Choice):
     """How a walker's goal funnel is indexed: by the cycle's clock or by phase (docs/transverse.md)."""
 
     TIME = "time"
+    SECTIONS = "sections"
     TRANSVERSE = "transverse"
 
 
@@ -56,8 +57,8 @@ class WalkerOptions:
     #: stop at the point nearest to it; the leads are tried in turn until one collocation succeeds
     #: (docs/walker.md)
     leads_s: tuple[float, ...] = (0.3, 0.5, 0.7, 0.9)
-    #: the goal's funnel indexed by the cycle's clock (lqrtree.goal.cycle) or by phase
-    #: (lqrtree.goal.transverse)
+    #: the goal's funnel indexed by the cycle's clock (lqrtree.goal.cycle), certified on the gait's
+    #: post-impact section (lqrtree.goal.sections) or indexed by phase (lqrtree.goal.transverse)
     goal_funnel: GoalFunnel = GoalFunnel.TIME
     #: a branch whose nearest row is on the gait ends at the gait's row a lead ahead ("point") or
     #: anywhere on the gait within ``phase_window_s`` of that row ("phase": the end's phase is a
@@ -153,8 +154,8 @@ _WALKER_NAMES = {"leads_s": "leads_s", "goal_funnel": "goal_funnel", "goal_end":
 
 
 def build_options(system, verifier: str | None = None, **overrides) -> BuildOptions:
-    """``system``'s documented build options (its ``default_verifier``, ``collocation_defaults``
-    and ``verifier_defaults``: plain data on the model, which imports no planner), with
+    """``system``'s documented build options (its ``default_verifier``, ``collocation_defaults``,
+    ``verifier_defaults`` and ``build_defaults``: plain data on the model, which imports no planner), with
     ``overrides`` (BuildOptions fields, or the walker's by the names of :data:`_WALKER_NAMES`)
     applied; None values leave the default.  A walker's option for a system with a fixed point
     is a ValueError, an unknown name a TypeError."""
@@ -166,7 +167,7 @@ def build_options(system, verifier: str | None = None, **overrides) -> BuildOpti
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise TypeError(f"unknown build option {unknown[0]!r}")
-    base = dict(verifier=verifier or system.default_verifier,
+    base = dict(getattr(system, "build_defaults", {}), verifier=verifier or system.default_verifier,
                 collocation=CollocationOptions(**system.collocation_defaults),
                 verifier_options=VerifierOptions(**system.verifier_defaults))
     if walker:
