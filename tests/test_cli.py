@@ -150,6 +150,10 @@ def test_build_writes_tree_and_report(tmp_path):
     assert set(rep["time_breakdown_s"]) >= {"trajopt", "tvlqr", "verify", "other"}
     assert rep["system"] == "pendulum" and rep["seed"] == 4 and rep["converged"]
     assert load(out).n_nodes == rep["nodes"]
+    # convergence is MAXITER covered-or-failed samples in a row; each branch's sample is recorded
+    assert rep["longest_streak"] == 5
+    added = rep["nodes_added_at"]
+    assert len(added) == rep["nodes"] - 1 and added == sorted(added) and all(1 <= a <= rep["samples"] - 5 for a in added)
 
 
 def test_ctrl_c_saves_a_loadable_partial_tree(tmp_path):

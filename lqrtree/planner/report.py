@@ -57,6 +57,10 @@ class BuildReport:
     #: samples held by a funnel whose rollout under the tree missed the goal (simulation verifier)
     samples_falsified: int = 0
     failure_reasons: dict = field(default_factory=dict)
+    #: the longest run of consecutive covered-or-failed samples (MAXITER of them converge)
+    longest_streak: int = 0
+    #: the samples counted when each branch was added: how fast samples still add branches
+    nodes_added_at: list = field(default_factory=list)
     version: str = __version__
 
     def to_json(self) -> dict:

@@ -284,6 +284,7 @@ class Run:
                               impacts=[True] * (len(ext.sols) - 1))
                 self.version += 1
                 self.streak = 0
+                rep.nodes_added_at.append(rep.samples)
             elif ext.success:
                 rep.samples_inside += 1
                 self.streak += 1
@@ -293,6 +294,7 @@ class Run:
                 rep.failure_reasons[key] = rep.failure_reasons.get(key, 0) + 1
                 self.streak += 1
         rep.nodes = tree.n_nodes
+        rep.longest_streak = max(rep.longest_streak, self.streak)
         self.bound = self.streak + sum(p.samples for p in self.pending)
 
 
