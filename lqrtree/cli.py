@@ -264,7 +264,7 @@ def cmd_build(a) -> int:
         tree, rep = build(sys_, opts, progress=bar.update, checkpoint=save, checkpoint_every_s=every_s,
                           resume=resume, executor=executor, address=a.address)
     except (NotImplementedError, RuntimeError) as exc:    # e.g. no gait, or no certified cycle funnel
-        raise UserError(str(exc).splitlines()[0]) from None
+        raise UserError((str(exc) or type(exc).__name__).splitlines()[0]) from None
     except OSError as exc:               # e.g. a full disk: the last checkpoint stays intact
         raise UserError(f"cannot write to {out}: {exc.strerror or exc}") from None
     finally:

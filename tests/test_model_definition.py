@@ -153,3 +153,24 @@ def test_registered_model_is_a_system_by_name():
     b = get_system("test-ball", mass=0.9)
     assert isinstance(b, Ball) and b.mass == 0.9
     assert get_system("test-ball", **b.params()).params() == b.params()
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cart-pole", "compass-gait", "acrobot"])
+def test_a_model_unpickled_in_a_fresh_process_has_its_methods(name):
+    """A build worker receives its system pickled, in a process that has made no model yet: the
+    derived methods must be there (a walker's workers once failed on System.f)."""
+    import pickle
+    import subprocess
+    import sys as _sys
+    s = get_system(name)
+    X = s.sample_states(s.sample_region, np.random.default_rng(0), 3)
+    U = np.full((3, s.m), 0.3)
+    code = ("import pickle, sys, numpy as np; s, X, U = pickle.loads(sys.stdin.buffer.read()); "
+            "out = [s.f(X, U)] + ([s.reset(X), s.guard(X)] if s.hybrid else []); "
+            "sys.stdout.buffer.write(pickle.dumps(out))")
+    r = subprocess.run([_sys.executable, "-c", code], input=pickle.dumps((s, X, U)), capture_output=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr.decode()[-500:]
+    want = [s.f(X, U)] + ([s.reset(X), s.guard(X)] if s.hybrid else [])
+    for a, b in zip(pickle.loads(r.stdout), want):
+        np.testing.assert_array_equal(a, b)

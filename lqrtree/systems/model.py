@@ -103,6 +103,12 @@ class Model(System):
         self.check()
         _compile(_owner(cls))
 
+    def __setstate__(self, state: dict) -> None:
+        # an unpickled model (a build worker's) is made without __init__: its class's derived
+        # methods must be installed in this process too
+        _compile(_owner(type(self)))
+        self.__dict__.update(state)
+
     def check(self) -> None:
         """Further checks of the parameters (a one-line ValueError); none by default."""
 
