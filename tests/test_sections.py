@@ -85,3 +85,52 @@ def test_states_in_the_preimage_walk_into_the_gait_and_the_tree_keeps_the_goal(w
     ctrl.reset()
     u = ctrl(0.0, X[claimed][0])
     assert u.shape == (1,) and np.isfinite(u).all() and ctrl.piece == 0
+
+
+def _walks_in_drake(walker, tree, x0, periods: int = 10) -> bool:
+    """Drake's own CompassGait (flat ground) and Simulator, the tree's controller at the system's
+    control rate seeing only (t, x): no fall and about ``periods`` steps in ``periods`` periods."""
+    from pydrake.examples import CompassGait as DrakeCG
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from lqrtree.interop import drake_controller
+
+    ctrl = tree.controller()
+    ctrl.reset()
+    b = DiagramBuilder()
+    cg = b.AddSystem(DrakeCG())
+    pol = b.AddSystem(drake_controller(ctrl, 4, 1, walker.control_dt, walker.from_drake_state))
+    b.Connect(cg.get_output_port(0), pol.get_input_port(0))
+    b.Connect(pol.get_output_port(0), cg.get_input_port(0))
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    cg_ctx = diagram.GetMutableSubsystemContext(cg, ctx)
+    params = cg_ctx.get_mutable_numeric_parameter(0)
+    params.set_slope(0.0)
+    params.set_gravity(9.8)
+    cg_ctx.SetContinuousState(walker.to_drake_state(x0))
+    ctx.SetAccuracy(1e-8)
+    toe0 = cg_ctx.get_discrete_state(0).get_value()[0]
+    period = float(tree.goal.funnel.t[-1])
+    sim.AdvanceTo(periods * period)
+    x_end = walker.from_drake_state(cg_ctx.get_continuous_state_vector().CopyToVector())
+    steps = (cg_ctx.get_discrete_state(0).get_value()[0] - toe0) / tree.goal.gait_step(walker)
+    return bool(not walker.fallen(x_end) and walker.hip_height(x_end) > 0.9 and steps >= periods - 1.5)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="a known model defect, measured: 3 of these 40 states start with "
+                   "the swing foot below the ground behind the stance leg; when the legs cross, our hybrid "
+                   "step sees no sign change of the guard and walks on with the foot below the ground in "
+                   "front, where Drake's collision witness (max of the clearance and the legs' order) fires")
+def test_states_in_the_goals_funnel_walk_in_drakes_simulator(walker, section_goal):
+    """Issue 22: states inside the section goal's funnel (E_0's preimage), run in Drake's own
+    CompassGait and Simulator under the tree's controller, keep walking (at least 0.99 of them)."""
+    goal, _ = section_goal
+    tree = Tree(walker, goal=goal)
+    X = walker.sample_states(walker.eval_region, np.random.default_rng([4, 4]), 1500)
+    X = X[goal.claims(walker, X)][:40]
+    assert len(X) >= 20
+    ok = np.array([_walks_in_drake(walker, tree, x) for x in X])
+    assert ok.mean() >= 0.99, f"{(~ok).sum()} of {len(X)} fell or stopped in Drake's simulator"
