@@ -120,10 +120,6 @@ def _walks_in_drake(walker, tree, x0, periods: int = 10) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a known model defect, measured: 3 of these 40 states start with "
-                   "the swing foot below the ground behind the stance leg; when the legs cross, our hybrid "
-                   "step sees no sign change of the guard and walks on with the foot below the ground in "
-                   "front, where Drake's collision witness (max of the clearance and the legs' order) fires")
 def test_states_in_the_goals_funnel_walk_in_drakes_simulator(walker, section_goal):
     """Issue 22: states inside the section goal's funnel (E_0's preimage), run in Drake's own
     CompassGait and Simulator under the tree's controller, keep walking (at least 0.99 of them)."""

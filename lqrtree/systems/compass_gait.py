@@ -185,10 +185,12 @@ class CompassGait(Model):
 
     def fall(self, x):
         """A leg past horizontal relative to the ground (|th - slope| >= pi/2): the hip is at or
-        below ground level (stance) or the swing leg has flailed out; neither is recoverable
-        walking.  (Legs crossing with the stance leg already past vertical drive the swing foot into
-        the ground in front without a guard crossing; that case is not flagged here.)"""
-        return (abs(x[0] - self.slope) >= np.pi / 2) | (abs(x[1] - self.slope) >= np.pi / 2)
+        below ground level (stance) or the swing leg has flailed out; or the swing foot below the
+        ground in front (th_sw < th_st, guard < 0) after a step: legs that cross with the foot
+        already below the ground (a start in the scuff zone) pass the guard without a sign change,
+        where Drake's collision witness fires a strike; no such loop is walking."""
+        return ((abs(x[0] - self.slope) >= np.pi / 2) | (abs(x[1] - self.slope) >= np.pi / 2)
+                | ((x[0] < x[1]) & (2.0 * self.slope - x[1] - x[0] < 0)))
 
     def impact_seen(self, x_prev, x):
         """From a state stream alone: the legs' angles swapped between two samples (the angles
