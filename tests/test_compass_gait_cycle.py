@@ -15,6 +15,8 @@ from lqrtree.closedloop.simulation import simulate
 from lqrtree.systems import get_system
 from lqrtree.tree import Tree
 
+from drake_walker import run_in_drake
+
 
 @pytest.fixture(scope="module")
 def walker():
@@ -122,35 +124,12 @@ def test_impact_time_is_located_to_1e9(walker):
 
 def test_controller_inside_drakes_simulator_recovers(walker, cycle, cycle_controller):
     """Drake's own CompassGait and its own impact handling; our controller sees only (t, x)."""
-    from pydrake.examples import CompassGait as DrakeCG
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
-    from lqrtree.interop import drake_controller
-
     tree, sol, _ = cycle_controller
     ctrl = tree.controller()
     ctrl.reset()
-
-    b = DiagramBuilder()
-    cg = b.AddSystem(DrakeCG())
-    pol = b.AddSystem(drake_controller(ctrl, 4, 1, 0.005, walker.from_drake_state))
-    b.Connect(cg.get_output_port(0), pol.get_input_port(0))
-    b.Connect(pol.get_output_port(0), cg.get_input_port(0))
-    diagram = b.Build()
-    sim = Simulator(diagram)
-    ctx = sim.get_mutable_context()
-    cg_ctx = diagram.GetMutableSubsystemContext(cg, ctx)
-    params = cg_ctx.get_mutable_numeric_parameter(0)
-    params.set_slope(0.0)
-    params.set_gravity(9.8)
     x0 = sol.x0[0] + np.array([0.0, 0.0, -0.3, 0.1])      # a velocity perturbation
-    cg_ctx.SetContinuousState(walker.to_drake_state(x0))
-    ctx.SetAccuracy(1e-8)
-    toe0 = cg_ctx.get_discrete_state(0).get_value()[0]
-    sim.AdvanceTo(10 * cycle.period)
-    x_end = walker.from_drake_state(cg_ctx.get_continuous_state_vector().CopyToVector())
-    toe = cg_ctx.get_discrete_state(0).get_value()[0]
-    steps = (toe - toe0) / cycle.step_length
+    x_end, travel = run_in_drake(walker, ctrl, x0, 0.005, 10 * cycle.period)
+    steps = travel / cycle.step_length
     assert not walker.fallen(x_end)
     assert steps >= 9.5            # it kept walking, at about the nominal step length
     assert walker.hip_height(x_end) > 0.9

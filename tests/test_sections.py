@@ -11,6 +11,8 @@ from lqrtree.goal import SectionGoal
 from lqrtree.systems import get_system
 from lqrtree.tree import Tree, load
 
+from drake_walker import run_in_drake
+
 
 @pytest.fixture(scope="module")
 def walker():
@@ -90,32 +92,10 @@ def test_states_in_the_preimage_walk_into_the_gait_and_the_tree_keeps_the_goal(w
 def _walks_in_drake(walker, tree, x0, periods: int = 10) -> bool:
     """Drake's own CompassGait (flat ground) and Simulator, the tree's controller at the system's
     control rate seeing only (t, x): no fall and about ``periods`` steps in ``periods`` periods."""
-    from pydrake.examples import CompassGait as DrakeCG
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
-    from lqrtree.interop import drake_controller
-
     ctrl = tree.controller()
     ctrl.reset()
-    b = DiagramBuilder()
-    cg = b.AddSystem(DrakeCG())
-    pol = b.AddSystem(drake_controller(ctrl, 4, 1, walker.control_dt, walker.from_drake_state))
-    b.Connect(cg.get_output_port(0), pol.get_input_port(0))
-    b.Connect(pol.get_output_port(0), cg.get_input_port(0))
-    diagram = b.Build()
-    sim = Simulator(diagram)
-    ctx = sim.get_mutable_context()
-    cg_ctx = diagram.GetMutableSubsystemContext(cg, ctx)
-    params = cg_ctx.get_mutable_numeric_parameter(0)
-    params.set_slope(0.0)
-    params.set_gravity(9.8)
-    cg_ctx.SetContinuousState(walker.to_drake_state(x0))
-    ctx.SetAccuracy(1e-8)
-    toe0 = cg_ctx.get_discrete_state(0).get_value()[0]
-    period = float(tree.goal.funnel.t[-1])
-    sim.AdvanceTo(periods * period)
-    x_end = walker.from_drake_state(cg_ctx.get_continuous_state_vector().CopyToVector())
-    steps = (cg_ctx.get_discrete_state(0).get_value()[0] - toe0) / tree.goal.gait_step(walker)
+    x_end, travel = run_in_drake(walker, ctrl, x0, walker.control_dt, periods * float(tree.goal.funnel.t[-1]))
+    steps = travel / tree.goal.gait_step(walker)
     return bool(not walker.fallen(x_end) and walker.hip_height(x_end) > 0.9 and steps >= periods - 1.5)
 
 
