@@ -195,10 +195,7 @@ def bench_tvlqr(reps: int = 5) -> dict:
 
 # ---- hybrid rollouts -------------------------------------------------------------------------
 def bench_hybrid(batch: int = 1024, drake_states: int = 8, reps: int = 2, steps: int = 5) -> dict:
-    from pydrake.examples import CompassGait as DrakeCG
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
-    from lqrtree.interop import drake_controller
+    from lqrtree.interop import drake_compass_gait
     from lqrtree.goal import CycleGoal
     from lqrtree.tree import Tree
     from lqrtree.goal.gait import find_limit_cycle
@@ -241,24 +238,9 @@ def bench_hybrid(batch: int = 1024, drake_states: int = 8, reps: int = 2, steps:
             log["ctrl_s"] += time.perf_counter() - t0
             return u
 
-        b = DiagramBuilder()
-        cg = b.AddSystem(DrakeCG())
-        pol = b.AddSystem(drake_controller(control, 4, 1, dt, w.from_drake_state))
-        b.Connect(cg.get_output_port(0), pol.get_input_port(0))
-        b.Connect(pol.get_output_port(0), cg.get_input_port(0))
-        diagram = b.Build()
-        sim = Simulator(diagram)
+        sim, cg_ctx = drake_compass_gait(w, control, dt)
         ctx = sim.get_mutable_context()
-        cg_ctx = diagram.GetMutableSubsystemContext(cg, ctx)
-        p = cg_ctx.get_mutable_numeric_parameter(0)
-        p.set_mass_hip(w.mass_hip)
-        p.set_mass_leg(w.mass_leg)
-        p.set_length_leg(w.l)
-        p.set_center_of_mass_leg(w.b)
-        p.set_gravity(w.gravity)
-        p.set_slope(w.slope)
         cg_ctx.SetContinuousState(w.to_drake_state(x0))
-        ctx.SetAccuracy(1e-8)
         t0 = time.perf_counter()
         sim.AdvanceTo(duration)
         log["t"] = ctx.get_time()

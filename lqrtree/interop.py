@@ -66,3 +66,34 @@ def drake_controller(policy, n: int | None = None, m: int | None = None, dt: flo
             dstate.get_mutable_vector().SetFromVector(control(context.get_time(), x))
 
     return _Controller()
+
+
+def drake_compass_gait(walker, policy, dt: float | None = None):
+    """pydrake's own ``CompassGait`` with ``walker``'s parameters (masses, leg, gravity, slope),
+    driven by ``policy`` through :func:`drake_controller` (our state order both ways) in a
+    ``Simulator`` at accuracy 1e-8: the independent plant a walker's closed loop is checked on.
+    Returns (simulator, the plant's context); set its state with
+    ``context.SetContinuousState(walker.to_drake_state(x0))``.  The plant's discrete state 0 is
+    its stance toe's distance along the ground (it moves at each strike)."""
+    from pydrake.examples import CompassGait
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    b = DiagramBuilder()
+    plant = b.AddSystem(CompassGait())
+    ctrl = b.AddSystem(drake_controller(policy, walker.n, walker.m, dt, walker.from_drake_state))
+    b.Connect(plant.get_output_port(0), ctrl.get_input_port(0))
+    b.Connect(ctrl.get_output_port(0), plant.get_input_port(0))
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    ctx.SetAccuracy(1e-8)
+    plant_ctx = diagram.GetMutableSubsystemContext(plant, ctx)
+    p = plant_ctx.get_mutable_numeric_parameter(0)
+    p.set_mass_hip(walker.mass_hip)
+    p.set_mass_leg(walker.mass_leg)
+    p.set_length_leg(walker.l)
+    p.set_center_of_mass_leg(walker.b)
+    p.set_gravity(walker.gravity)
+    p.set_slope(walker.slope)
+    return sim, plant_ctx
