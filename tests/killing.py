@@ -1,5 +1,5 @@
-"""What the fault tests share: the processes below a process (read from /proc, Linux), and a
-command-line build with one of its processes killed in the middle."""
+"""What the fault tests share: the processes below a process (read from /proc, Linux), a
+command-line build with one of its processes killed in the middle, and the build it must equal."""
 import json
 import os
 import signal
@@ -7,7 +7,31 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 PY = [sys.executable, "-m", "lqrtree"]
+#: a pendulum build of a few seconds (10 nodes) with a window of extensions over two workers
+ARGS = ["build", "pendulum", "--seed", "5", "--max-iter", "40", "--workers", "2", "--quiet"]
+
+
+def build_whole(out):
+    """The build of ARGS into ``out`` in which nothing died (exit 0); returns ``out``."""
+    res = subprocess.run(PY + ARGS + ["--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def assert_same_tree_file(a, b):
+    """The tree files ``a`` and ``b`` hold the same arrays (metadata aside), and b has branches."""
+    a, b = (_tree_arrays(p) for p in (a, b))
+    assert a.keys() == b.keys() and len(b["piece_table"]) > 1
+    for k in b:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def _tree_arrays(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files if k != "metadata"}
 
 
 def processes() -> dict:

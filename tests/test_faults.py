@@ -6,32 +6,15 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
-from killing import PY, build_killing_one
+from killing import ARGS, assert_same_tree_file, build_killing_one, build_whole
 
 from lqrtree.parallel import RETRIES, Shared, make_executor
 from lqrtree.systems import Pendulum
-
-#: a pendulum build of a few seconds (10 nodes) with a window of extensions over two workers
-ARGS = ["build", "pendulum", "--seed", "5", "--max-iter", "40", "--workers", "2", "--quiet"]
-
-
-def _arrays(path):
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files if k != "metadata"}
-
-
-def _assert_same_tree_file(a, b):
-    a, b = _arrays(a), _arrays(b)
-    assert a.keys() == b.keys() and len(b["piece_table"]) > 1
-    for k in b:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-
 
 def _kill_first_run(marker, shared):
     """Kills its own process the first time it runs (the marker then names that process)."""
@@ -138,10 +121,7 @@ class _KillsAWorker(Pendulum):
 @pytest.fixture(scope="module")
 def whole(tmp_path_factory):
     """The build of ARGS in which nothing died."""
-    out = tmp_path_factory.mktemp("whole")
-    res = subprocess.run(PY + ARGS + ["--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    return out
+    return build_whole(tmp_path_factory.mktemp("whole"))
 
 
 def test_a_build_whose_worker_is_killed_mid_extension_grows_the_same_tree(whole, tmp_path, caplog):
@@ -165,7 +145,7 @@ def test_a_build_whose_worker_is_killed_mid_extension_grows_the_same_tree(whole,
     for k in ("samples", "samples_inside", "samples_failed", "failure_reasons"):
         assert getattr(rep, k) == want[k], k
     tree.save(tmp_path / "killed.npz")
-    _assert_same_tree_file(tmp_path / "killed.npz", whole / "tree.npz")
+    assert_same_tree_file(tmp_path / "killed.npz", whole / "tree.npz")
 
 
 def _busy_worker(build_pid, table):
@@ -183,7 +163,7 @@ def test_a_cli_build_whose_worker_is_killed_finishes_with_the_same_tree(whole, t
     rep = json.loads((out / "report.json").read_text())
     assert rep["converged"] and nodes_then < rep["nodes"]          # killed mid-build
     assert f"worker process {victim} ended" in err and "Traceback" not in err, err
-    _assert_same_tree_file(out / "tree.npz", whole / "tree.npz")
+    assert_same_tree_file(out / "tree.npz", whole / "tree.npz")
 
 
 def test_a_build_stopped_with_draws_in_flight_resumes_to_the_tree_of_one_never_stopped(whole, tmp_path):
@@ -207,4 +187,4 @@ def test_a_build_stopped_with_draws_in_flight_resumes_to_the_tree_of_one_never_s
     tree, state = saved[-1]
     again, _ = build(sys_, opts, resume=(tree, BuildState.from_json(json.loads(json.dumps(state.to_json())))))
     again.save(tmp_path / "resumed.npz")
-    _assert_same_tree_file(tmp_path / "resumed.npz", whole / "tree.npz")
+    assert_same_tree_file(tmp_path / "resumed.npz", whole / "tree.npz")

@@ -11,25 +11,17 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 import pytest
-from killing import descendants, build_killing_one
+from killing import ARGS, PY, assert_same_tree_file, build_killing_one, build_whole, descendants
 
 pytest.importorskip("ray", reason="Ray is not installed (pip install 'lqrtree[cluster]')")
 
-PY = [sys.executable, "-m", "lqrtree"]
-ARGS = ["build", "pendulum", "--seed", "5", "--max-iter", "40", "--workers", "2", "--quiet"]
 
 
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _arrays(path):
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files if k != "metadata"}
 
 
 @pytest.fixture(scope="module")
@@ -77,17 +69,7 @@ def ray_head(ray_env):
 @pytest.fixture(scope="module")
 def local(tmp_path_factory):
     """The local-process build of the same seed and workers."""
-    out = tmp_path_factory.mktemp("local")
-    res = subprocess.run(PY + ARGS + ["--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    return out
-
-
-def _assert_same_tree(a, b):
-    a, b = _arrays(a / "tree.npz"), _arrays(b / "tree.npz")
-    assert a.keys() == b.keys() and len(b["piece_table"]) > 1
-    for k in b:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    return build_whole(tmp_path_factory.mktemp("local"))
 
 
 def test_ray_build_equals_the_local_process_build(ray_head, ray_env, local, tmp_path):
@@ -95,7 +77,7 @@ def test_ray_build_equals_the_local_process_build(ray_head, ray_env, local, tmp_
     res = subprocess.run(PY + ARGS + ["--out", str(on_ray), "--executor", "ray", "--address", ray_head[0]],
                          capture_output=True, text=True, timeout=300, env=ray_env)
     assert res.returncode == 0, res.stderr
-    _assert_same_tree(on_ray, local)
+    assert_same_tree_file(on_ray / "tree.npz", local / "tree.npz")
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the Ray workers in /proc")
@@ -113,7 +95,7 @@ def test_a_ray_build_whose_worker_is_killed_mid_task_equals_the_local_process_bu
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
     assert rep["converged"] and nodes_then < rep["nodes"]            # killed mid-build
-    _assert_same_tree(out, local)
+    assert_same_tree_file(out / "tree.npz", local / "tree.npz")
 
 
 #: a task that kills the Ray worker running it, each time, through the build's executor
