@@ -33,8 +33,8 @@ def main():
     a = ap.parse_args()
     t0 = time.perf_counter()
     if a.tree:
-        sys_ = load(a.tree).system
-        goal = load(a.tree).goal
+        built = load(a.tree)
+        sys_, goal = built.system, built.goal
     else:
         sys_ = get_system("compass-gait")
         goal = section_goal(sys_, seed=0)

@@ -84,15 +84,16 @@ class SectionGoal(CycleGoal):
 
     @classmethod
     def from_arrays(cls, system, funnel: GridSolution, rho: np.ndarray, data: dict, info: dict) -> "SectionGoal":
-        """The inverse of :meth:`arrays` (shapes checked; ValueError naming what is wrong)."""
+        """The inverse of :meth:`arrays`, from float arrays of finite values (a tree file's reader
+        checks those, :func:`lqrtree.treefile.floats`): shapes and the set checked here, a
+        ValueError naming what is wrong."""
         n = funnel.x0.shape[1]
-        shape = np.asarray(data["sec_shape"], float)
-        D, W, Q = (np.asarray(data[k]) for k in ("sec_D", "sec_W", "sec_Q"))
+        shape, D, W, Q = (np.asarray(data[k], float) for k in ("sec_shape", "sec_D", "sec_W", "sec_Q"))
         if shape.shape != (2,) or shape[0] not in (2, 4) or not 1 <= shape[1] <= 4:
             raise ValueError("the goal's section set has a bad shape record")
         q = n - 1 if shape[0] == 2 else (n - 1) + (n - 1) * n // 2
         for name, a, want in (("sec_D", D, (n,)), ("sec_W", W, (n, n - 1)), ("sec_Q", Q, (q, q))):
-            if a.shape != want or not np.issubdtype(a.dtype, np.floating) or not np.all(np.isfinite(a)):
+            if a.shape != want:
                 raise ValueError(f"array {name!r} is malformed")
         if np.any(D <= 0) or np.min(np.linalg.eigvalsh(0.5 * (Q + Q.T))) <= 0:
             raise ValueError("the goal's section set is not a bounded set")
