@@ -118,6 +118,10 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--walker-rollouts", choices=["parent", "goal"], default=None,
                    help="walkers, --verifier simulation: branch rollouts must reach the parent's "
                         "funnel slice, or walk into the gait (docs/walker.md)")
+    b.add_argument("--branch-funnel", choices=["riccati", "fitted"], default=None,
+                   help="walkers: a branch's funnel shaped by the TVLQR's S (the paper's, default) or "
+                        "fitted to its rollouts and certified by rollouts into the goal (needs "
+                        "--verifier simulation; docs/walker.md)")
     b.add_argument("--skip-recovered", action="store_true",
                    help="also skip samples in no funnel that the tree's policy recovers by entry by "
                         "simulation (they count as covered; docs/walker.md)")
@@ -212,7 +216,8 @@ def _checkpoint_interval() -> float:
 
 def _flag_words(message: str) -> str:
     """An option's error in the command line's words (``goal_end`` -> ``--goal-end``)."""
-    for name in ("goal_funnel", "goal_end", "max_strikes", "walker rollouts", "walker_rollouts"):
+    for name in ("goal_funnel", "goal_end", "max_strikes", "walker rollouts", "walker_rollouts",
+                 "branch funnel", "branch_funnel"):
         message = message.replace(name, "--" + name.replace("_", "-").replace(" ", "-"))
     return message
 
@@ -236,7 +241,7 @@ def cmd_build(a) -> int:
         opts = build_options(sys_, verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
                              time_limit_s=a.time_limit, goal_funnel=a.goal_funnel, goal_end=a.goal_end,
                              max_strikes=a.max_strikes, walker_rollouts=a.walker_rollouts,
-                             skip_recovered=a.skip_recovered or None)
+                             branch_funnel=a.branch_funnel, skip_recovered=a.skip_recovered or None)
     except ValueError as exc:
         raise UserError(_flag_words(str(exc))) from None
     every_s = _checkpoint_interval()

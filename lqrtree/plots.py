@@ -67,7 +67,7 @@ def draw_funnels(ax, tree: Tree, i: int, j: int, color="tab:blue", alpha=0.12, s
         keep = np.nonzero(p.rho > 0)[0][::stride]
         if len(keep) == 0:
             continue
-        poly = slice_polygons(p.sol.S[keep], p.rho[keep], p.sol.x0[keep], i, j)
+        poly = slice_polygons(p.funnel_form[keep], p.rho[keep], p.sol.x0[keep], i, j)
         for c in _copies(sys, poly, i, j):
             polys.extend(c)
         lines.extend(_copies(sys, p.sol.x0[:, [i, j]], i, j))

@@ -1,7 +1,8 @@
 """The tree file (SPEC §5): plain numeric arrays plus one JSON metadata entry with a format version,
 written atomically (temporary file, then rename) and read without ever executing code from it.
 
-Arrays: the flat rows of every piece (``t, x0, u0, xd0, S, Sdot, K, rho``; :class:`FlatRows`),
+Arrays: the flat rows of every piece (``t, x0, u0, xd0, S, Sdot, K, rho``; :class:`FlatRows`;
+``S`` the TVLQR's cost-to-go, and ``form`` the funnels' forms where some were fitted),
 ``offsets`` (first row of each piece), ``piece_table`` (per piece: node, next piece, next index,
 impact, stationary) and the goal's own arrays (:meth:`lqrtree.goal.Goal.arrays`); ``metadata``:
 the system's name and parameters, the build's options and report, the goal's information.
@@ -68,6 +69,9 @@ def write(path: str, pieces: list[Piece], flat, meta: dict, extra: dict) -> None
     """Write the pieces (their flat rows ``flat``), ``extra`` arrays and ``meta`` to ``path``
     atomically, with the umask's permissions."""
     arrays = {k: getattr(flat, k) for k in PIECE_FIELDS}
+    arrays["S"] = flat.cost                  # the TVLQR's; the funnels' forms where fitted:
+    if any(p.form is not None for p in pieces):
+        arrays["form"] = flat.S
     arrays["rho"] = flat.rho
     arrays["offsets"] = flat.offsets
     arrays["piece_table"] = np.array(
@@ -309,11 +313,15 @@ def pieces_of(data: dict, system) -> list[Piece]:
     if not np.all(a["rho"][:offs[1]] > 0):
         raise TreeFileError("the goal's piece must have a funnel (rho > 0) on every row")
     check_forms(a["S"], "array 'S'", a["rho"] > 0)
+    form = floats(data, "form", (G, n, n)) if "form" in data else None
+    if form is not None:
+        check_forms(form, "array 'form'", a["rho"] > 0)
     pieces = []
     for i, (node, nxt, nidx, imp, stat) in enumerate(table):
         lo, hi = offs[i], offs[i + 1]
         sol = GridSolution(*(a[k][lo:hi] for k in PIECE_FIELDS))
-        pieces.append(Piece(sol, a["rho"][lo:hi], int(node), int(nxt), int(nidx), bool(imp), bool(stat)))
+        fitted = None if form is None or np.array_equal(form[lo:hi], sol.S) else form[lo:hi]
+        pieces.append(Piece(sol, a["rho"][lo:hi], int(node), int(nxt), int(nidx), bool(imp), bool(stat), fitted))
     return pieces
 
 

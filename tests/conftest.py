@@ -9,7 +9,8 @@ from lqrtree.planner import build_options
 
 
 #: the modules that share the walker's goal (a session fixture)
-_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees", "test_sections"}
+_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees", "test_sections",
+                   "test_fitted_funnels"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -54,8 +54,10 @@ def files(tmp_path_factory):
     clock = Tree(cg, goal=CycleGoal(sol, np.full(G, 0.01), (sol.S, 0.005),
                                     {"period_s": float(sol.t[-1]), "basin": {"periods": 2}}))
     cut = lambda a, b: GridSolution(*(getattr(sol, k)[a:b] for k in ("t", "x0", "u0", "xd0", "S", "Sdot", "K")))
-    # a branch through a strike: the gait's last rows, then its first, handing over to the goal
-    clock.add_node([cut(G - 40, G), cut(0, 30)], [np.full(40, 0.01), np.full(30, 0.01)], 30, impacts=[True])
+    # a branch through a strike: the gait's last rows, then its first, handing over to the goal,
+    # its funnel's forms fitted (here: twice the TVLQR's, the arrays, not a certificate)
+    A, B = cut(G - 40, G), cut(0, 30)
+    clock.add_node([A, B], [np.full(40, 0.01), np.full(30, 0.01)], 30, impacts=[True], forms=[2 * A.S, 2 * B.S])
     clock.commit = True
     out["walker"] = _save(clock, d / "walker.npz")
     out["transverse"] = _save(Tree(cg, goal=TransverseGoal(sol, np.full(G, 0.01), _basin(sol), {})),
@@ -155,7 +157,7 @@ def _array_mutations(arrays: dict, rng: np.random.Generator):
 
 def _form_mutations(arrays: dict, rng: np.random.Generator):
     """Forms made asymmetric, indefinite, singular or tiny on a random row; grids broken."""
-    for k in [k for k in ("S", "goal_core_S", "tv_S", "tv_VS") if k in arrays]:
+    for k in [k for k in ("S", "form", "goal_core_S", "tv_S", "tv_VS") if k in arrays]:
         S = arrays[k]
         r = int(rng.integers(len(S)))
         for what, f in (("asymmetric", lambda A: A + np.triu(np.ones_like(A), 1) * np.abs(A).max()),

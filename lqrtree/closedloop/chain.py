@@ -31,6 +31,13 @@ class Piece:
     next_index: int = 0
     impact: bool = False
     stationary: bool = False
+    #: the funnel's form on each row, {xbar' form xbar <= rho}, where it was fitted to rollouts
+    #: (:mod:`lqrtree.funnels.fitted`); None: the TVLQR cost-to-go ``sol.S`` (the paper's)
+    form: np.ndarray | None = None
+
+    @property
+    def funnel_form(self) -> np.ndarray:
+        return self.sol.S if self.form is None else self.form
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +50,7 @@ class FlatRows:
     x0: np.ndarray       #: (R, n) nominal state
     u0: np.ndarray       #: (R, m) nominal input
     xd0: np.ndarray      #: (R, n) nominal state's velocity
-    S: np.ndarray        #: (R, n, n) TVLQR cost-to-go matrix
+    S: np.ndarray        #: (R, n, n) the funnel's form (V = xbar' S xbar): :attr:`Piece.funnel_form`
     Sdot: np.ndarray     #: (R, n, n) its time derivative
     K: np.ndarray        #: (R, m, n) TVLQR gain
     rho: np.ndarray      #: (R,) funnel level (V <= rho; 0: no funnel)
@@ -52,6 +59,7 @@ class FlatRows:
     offsets: np.ndarray  #: (P + 1,) first row of each piece, then R
     tgo: np.ndarray      #: (R,) time to the goal along the chain of pieces (goal rows: 0)
     hw: np.ndarray       #: (R, n) half-widths of the funnel slice's bounding box
+    cost: np.ndarray     #: (R, n, n) TVLQR cost-to-go matrix (``S`` but where a form was fitted)
 
 
 def half_widths(S: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -96,19 +104,21 @@ class Chain:
         self._flat = None
 
     def add_node(self, sols: list[GridSolution], rhos: list[np.ndarray], parent_entry: int,
-                 impacts: list[bool] | None = None) -> int:
-        """Append a trajectory whose last piece ends at flat row ``parent_entry``."""
+                 impacts: list[bool] | None = None, forms: list[np.ndarray | None] | None = None) -> int:
+        """Append a trajectory whose last piece ends at flat row ``parent_entry`` (``forms``: the
+        pieces' fitted funnel forms, :attr:`Piece.form`)."""
         node = self.n_nodes
         fl = self.flat()
         p_piece, p_index = fl.piece[parent_entry], fl.index[parent_entry]
         first = len(self.pieces)
         impacts = impacts or [False] * (len(sols) - 1)
+        forms = forms or [None] * len(sols)
         for i, (sol, rho) in enumerate(zip(sols, rhos)):
             last = i == len(sols) - 1
             self.pieces.append(Piece(sol, np.asarray(rho, float), node,
                                      next_piece=int(p_piece) if last else first + i + 1,
                                      next_index=int(p_index) if last else 0,
-                                     impact=False if last else bool(impacts[i])))
+                                     impact=False if last else bool(impacts[i]), form=forms[i]))
         self._flat = None
         return node
 
@@ -137,6 +147,9 @@ class Chain:
             return self._flat
         offs = np.cumsum([0] + [len(p.sol.t) for p in self.pieces])
         cat = {k: np.concatenate([getattr(p.sol, k) for p in self.pieces]) for k in PIECE_FIELDS}
+        cost = cat["S"]
+        if any(p.form is not None for p in self.pieces):
+            cat["S"] = np.concatenate([p.funnel_form for p in self.pieces])
         rho = np.concatenate([p.rho for p in self.pieces])
         piece = np.concatenate([np.full(len(p.sol.t), i) for i, p in enumerate(self.pieces)])
         index = np.concatenate([np.arange(len(p.sol.t)) for p in self.pieces])
@@ -153,7 +166,7 @@ class Chain:
             end_tgo[i] = 0.0 if q.node == 0 else q.sol.t[-1] - q.sol.t[p.next_index] + end_tgo[p.next_piece]
             tgo[offs[i]:offs[i + 1]] = p.sol.t[-1] - p.sol.t + end_tgo[i]
         self._flat = FlatRows(**cat, rho=rho, piece=piece, index=index, offsets=offs, tgo=tgo,
-                              hw=half_widths(cat["S"], rho))
+                              hw=half_widths(cat["S"], rho), cost=cost)
         return self._flat
 
     # ---- queries ----------------------------------------------------------------------------

@@ -75,7 +75,7 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
     for lv in levels:
         X.append(fl.x0[r] + _on_boundary(fl.S[r], lv, d))
         R.append(r)
-    ok = _succeeds(sub, np.concatenate(X), np.concatenate(R))
+    ok = succeeds(sub, np.concatenate(X), np.concatenate(R))
     if not ok[0]:
         return 0.0, {"nominal": False}
     grid = ok[1:].reshape(J, K)
@@ -89,7 +89,7 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
         r, d = _draw(rng, rows, opt.confirm, sys.n)
         scale = np.where(np.arange(opt.confirm) < opt.confirm // 3, rng.uniform(0, 1, opt.confirm) ** (1 / sys.n), 1.0)
         Xc = fl.x0[r] + _on_boundary(fl.S[r], lv, d * scale[:, None])
-        good = _succeeds(sub, Xc, r)
+        good = succeeds(sub, Xc, r)
         failed += int((~good).sum())
         if good.all():
             return lv, {"nominal": True, "rung": top, "failed": failed}
@@ -97,9 +97,10 @@ def goal_rollout_level(tree, sols, target: int, rng: np.random.Generator,
     return 0.0, {"nominal": True, "rung": 0, "failed": failed}
 
 
-def _succeeds(sub, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Each state, started on its row of ``sub`` and run under its tracking law without re-look-ups,
-    passes the evaluation's success test (states below the ground pass: no funnel claims them)."""
+def succeeds(sub, X: np.ndarray, rows: np.ndarray, refine: bool = False) -> np.ndarray:
+    """Each state, started on its row of ``sub`` (``refine``: its clock refined along the flow, as
+    the policy enters it there) and run under its tracking law without re-look-ups, passes the
+    evaluation's success test (states below the ground pass: no funnel claims them)."""
     sys = sub.system
-    roll = Tracker(sub).run(X, rows, sub.horizon())
+    roll = Tracker(sub).run(X, rows, sub.horizon(), refine=refine)
     return sub.goal.success(sys, roll) | ~sys.admissible(X)

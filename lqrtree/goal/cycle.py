@@ -84,6 +84,12 @@ class CycleGoal(Goal):
     def meta(self) -> dict:
         return {} if self.core is None else {"goal_core_level": float(self.core[1])}
 
+    def promises(self, system, X) -> np.ndarray:
+        """States from which the goal's certificates promise the success test: the basin's (it
+        promises the core within ``periods`` periods, and the core is invariant), or the core's
+        where the basin promises nothing."""
+        return self.holds(system, X, of="basin" if self.periods > 0 else "core")
+
     def holds(self, system, X, of="core"):
         """Whether states X lie inside the core (``of="core"``) or the basin (``"basin"``: the
         goal piece's own funnel) at the time of the cycle that best fits each (a fine scan of V,

@@ -68,6 +68,10 @@ class SectionGoal(CycleGoal):
         inside = self.preimage(system, X)
         return inside if of == "core" else inside | super().holds(system, X, "basin")
 
+    def promises(self, system, X) -> np.ndarray:
+        # E_0's preimage is certified; the rows' basin promises the clock goal's core, not E_0
+        return self.preimage(system, X)
+
     claims_beyond_rows = True
 
     def claims(self, system, X):

@@ -9,7 +9,7 @@ from ..control import GridSolution
 from ..funnels.verifiers import get_verifier
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
-from .options import BuildOptions, WalkerRollouts
+from .options import BranchFunnel, BuildOptions, WalkerRollouts
 
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
@@ -29,5 +29,7 @@ def falsifies(sys: System, opts: BuildOptions) -> bool:
 
 
 def to_goal(sys: System, opts: BuildOptions) -> bool:
-    # walkers' branches certified by rollouts to the goal (lqrtree.funnels.rollout)
-    return bool(sys.hybrid) and get_verifier(opts.verifier).falsifies_by_tree and opts.walker.rollouts == WalkerRollouts.GOAL
+    # walkers' branches certified by rollouts to the goal (lqrtree.funnels.rollout, .fitted)
+    w = opts.walker
+    return bool(sys.hybrid) and get_verifier(opts.verifier).falsifies_by_tree and (
+        w.rollouts == WalkerRollouts.GOAL or w.branch_funnel == BranchFunnel.FITTED)

@@ -9,6 +9,7 @@ import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
 from ..control import tvlqr
+from ..funnels.fitted import fitted_funnel
 from ..funnels.hybrid import hybrid_rho
 from ..funnels.rollout import goal_rollout_level
 from ..funnels.verifiers import get_verifier
@@ -17,7 +18,7 @@ from ..systems.base import System
 from ..trajectory import Segment, Trajectory
 from ..trajopt import PhaseEnd, collocate
 from .branch import to_goal, verify_branch
-from .options import BuildOptions, GoalEnd
+from .options import BranchFunnel, BuildOptions, GoalEnd
 from .report import Extension, Outcome
 from .snapshot import Snapshot, TreeLinks
 
@@ -139,13 +140,23 @@ def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
     if not res.success:
         return Extension(False, Outcome.COLLOCATION, timings=tm, detail=str(res.status))
     t = time.perf_counter()
-    sols = tvlqr(sys, res.trajectory, links.S[target], substeps=opts.substeps, jump=opts.jump)
+    sols = tvlqr(sys, res.trajectory, links.cost[target], substeps=opts.substeps, jump=opts.jump)
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     vo = opts.verifier_options
     if to_goal(sys, opts):
         if links.tree is None:
             raise ValueError("rollouts to the goal need the tree: snapshot(tree, with_tree=True)")
+        if opts.walker.branch_funnel == BranchFunnel.FITTED:
+            try:
+                fitted, _ = fitted_funnel(links.tree, sols, target, rng)
+            except Exception as exc:
+                tm["verify"] = time.perf_counter() - t
+                return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
+            tm["verify"] = time.perf_counter() - t
+            if fitted is None:
+                return Extension(False, Outcome.EMPTY, timings=tm)
+            return Extension(True, Outcome.ADDED, sols, fitted[1], int(target), tm, forms=fitted[0])
         level, _ = goal_rollout_level(links.tree, sols, target, rng)
         tm["verify"] = time.perf_counter() - t
         if not level > 0:

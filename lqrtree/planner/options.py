@@ -49,6 +49,14 @@ class WalkerRollouts(_Choice):
     GOAL = "goal"
 
 
+class BranchFunnel(_Choice):
+    """A walker's branch funnel shape: the TVLQR's S scaled (the paper's) or fitted per block of
+    rows to the branch's rollouts (:mod:`lqrtree.funnels.fitted`; ``simulation`` verifier)."""
+
+    RICCATI = "riccati"
+    FITTED = "fitted"
+
+
 @dataclass
 class WalkerOptions:
     """A walker's (limit-cycle goal's) planning options."""
@@ -70,11 +78,15 @@ class WalkerOptions:
     max_strikes: int = 1
     #: with the ``simulation`` verifier: what a branch's rollouts must reach
     rollouts: WalkerRollouts = WalkerRollouts.PARENT
+    #: a branch's funnel: the TVLQR's S with the verifier's levels ("riccati"), or forms fitted to
+    #: its rollouts and certified by rollouts into the goal ("fitted"; ``simulation`` verifier)
+    branch_funnel: BranchFunnel = BranchFunnel.RICCATI
 
     def __post_init__(self):
         self.goal_funnel = GoalFunnel.of("goal_funnel", self.goal_funnel)
         self.goal_end = GoalEnd.of("goal_end", self.goal_end)
         self.rollouts = WalkerRollouts.of("walker rollouts", self.rollouts)
+        self.branch_funnel = BranchFunnel.of("branch funnel", self.branch_funnel)
         self.leads_s = tuple(float(v) for v in self.leads_s)
         if not self.leads_s or min(self.leads_s) <= 0:
             raise ValueError(f"leads_s must be positive seconds, got {self.leads_s!r}")
@@ -132,6 +144,9 @@ class BuildOptions:
         for name in ("max_iter", "max_samples", "max_nodes", "workers", "substeps", "falsify_block"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)!r}")
+        if self.walker.branch_funnel == BranchFunnel.FITTED and self.verifier != "simulation":
+            raise ValueError("branch_funnel 'fitted' is certified by rollouts: it needs the "
+                             f"simulation verifier, not {self.verifier!r}")
         if self.window is not None and int(self.window) < 0:
             raise ValueError(f"window must be >= 0, got {self.window}")
 
@@ -150,7 +165,8 @@ def window(opts: BuildOptions) -> int:
 
 #: the walker's options by the names ``build_options`` and the command line give them
 _WALKER_NAMES = {"leads_s": "leads_s", "goal_funnel": "goal_funnel", "goal_end": "goal_end",
-                 "phase_window_s": "phase_window_s", "max_strikes": "max_strikes", "walker_rollouts": "rollouts"}
+                 "phase_window_s": "phase_window_s", "max_strikes": "max_strikes", "walker_rollouts": "rollouts",
+                 "branch_funnel": "branch_funnel"}
 
 
 def build_options(system, verifier: str | None = None, **overrides) -> BuildOptions:

@@ -34,6 +34,8 @@ class Extension:
     parent_row: int = -1
     timings: dict = field(default_factory=lambda: {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0})
     detail: str = ""         #: the solver's or verifier's own words, where it gave some
+    #: the pieces' fitted funnel forms (:mod:`lqrtree.funnels.fitted`); None: the TVLQR's S
+    forms: list[np.ndarray] | None = None
 
     @property
     def reason(self) -> str:

@@ -281,7 +281,7 @@ class Run:
                 rep.time_breakdown_s[k] += v
             if ext.success and (self.falsify or not (opts.skip_covered and tree.contains(e.x_s))):
                 tree.add_node(ext.sols, ext.rhos, ext.parent_row,
-                              impacts=[True] * (len(ext.sols) - 1))
+                              impacts=[True] * (len(ext.sols) - 1), forms=ext.forms)
                 self.version += 1
                 self.streak = 0
                 rep.nodes_added_at.append(rep.samples)

@@ -23,8 +23,9 @@ class TreeLinks:
     x0: np.ndarray
     u0: np.ndarray
     xd0: np.ndarray
-    S: np.ndarray
+    S: np.ndarray        #: the funnels' forms (:attr:`lqrtree.closedloop.chain.FlatRows.S`)
     rho: np.ndarray
+    cost: np.ndarray     #: the TVLQR's cost-to-go (a branch's final condition)
     next_piece: np.ndarray
     next_index: np.ndarray
     impact: np.ndarray
@@ -51,7 +52,7 @@ def snapshot(tree: Tree, with_tree: bool = False) -> Snapshot:
         return Snapshot(fl.x0[rows], fl.S[rows], fl.rho[rows], rows)
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
     links = TreeLinks(tree.copy() if with_tree else None,      # a copy: the build's tree grows on
-                      fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho,
+                      fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho, fl.cost,
                       np.array([p.next_piece for p in tree.pieces]),
                       np.array([p.next_index for p in tree.pieces]),
                       np.array([p.impact for p in tree.pieces]))

@@ -1,0 +1,217 @@
+"""A walker's branch funnel shaped by its data (issue 22, item 2): on each block of a branch's rows
+(``blocks`` per piece), the ellipsoid {xbar' F xbar <= 1}, F = D^-1 Q D^-1 in the region's units
+D, that an SDP (:func:`lqrtree.funnels.levelset.fit_level`) fits to labelled rollouts: it holds
+as many of the training states whose closed loop walks as it can and none whose loop fails; then
+it is tested on fresh states drawn after it is fixed (a third inside, the rest on its boundary,
+at random rows of the block; ``confirm`` of them) and, once they all pass, certified on
+``certify`` more, each run as the policy runs a state it enters there (the
+clock refined along the flow, the branch's chain followed without re-look-up down to the gait,
+the saturated input held at the control rate) and judged by the evaluation's success test, which
+ends in the goal's certified set.  A failing state joins the excluded ones and the block is
+fitted again (``rounds`` times); a block that still fails is shrunk and tried again (``shrinks``
+times), and has no funnel if that fails too.
+
+Why: the TVLQR's S makes slices thin in the walker's energy, along which its closed loop in fact
+recovers states far out (docs/walker.md); the SDP's shape follows what the loop recovers.  The
+claim is sampled: with ``certify`` fresh states all passing, the share of the block's draw that
+fails is below ln(1/beta)/certify with confidence 1 - beta for one test of a fixed set (Cunis,
+arXiv 2306.02832), ln(T/beta)/certify over the T tests a block may take; the draw is the one
+``lqrtree evaluate --inside`` makes, which measures the rate on the whole tree.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..closedloop.tracking import Tracker
+from .geometry import boundary_points, ellipsoid_samples
+from .levelset import fit_level
+from .rollout import succeeds
+
+#: the periods past a row's time to go after which a loop in a set the goal promises is judged by it
+BASIN_AFTER_PERIODS = 3.0
+
+
+@dataclass
+class FittedOptions:
+    """The blocks and the test states of :func:`fitted_funnel`."""
+
+    #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
+    blocks: int = 4
+    #: training states per block, at log-uniform radii in [r_min, radius] (region units)
+    train: int = 48
+    #: fresh states per block and round that must all pass
+    confirm: int = 48
+    #: then, once a block passes, fresh states that must all pass for its certificate (a third
+    #: inside, the rest on its boundary); a failure sends the block back to the rounds
+    certify: int = 144
+    #: refits with the counterexamples found, then shrinks of the block's radius by ``shrink``
+    rounds: int = 4
+    shrinks: int = 6
+    shrink: float = 1.3
+    #: the largest half-axis of a block's ellipsoid [region units], and the training draws' reach
+    radius: float = 1.5
+    r_min: float = 0.02
+
+
+def region_scale(sys) -> np.ndarray:
+    """The region's margins D (a walker's REGION_MARGIN): the unit of a form's fit."""
+    return np.asarray(getattr(sys, "REGION_MARGIN", np.ones(sys.n)), float)
+
+
+def _blocks(fl, pieces: range, k: int) -> list[np.ndarray]:
+    out = []
+    for p in pieces:
+        lo, hi = int(fl.offsets[p]), int(fl.offsets[p + 1])
+        out += [b for b in np.array_split(np.arange(lo, hi), min(k, hi - lo)) if len(b)]
+    return out
+
+
+def _ball(rng, k: int, n: int, r_min: float, r_max: float) -> np.ndarray:
+    """k directions at radii half log-uniform in [r_min, r_max], half uniform in the ball's volume
+    (the boundary's neighbourhood is where a fit needs its excluded states)."""
+    d = rng.standard_normal((k, n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = np.where(np.arange(k) % 2 == 0, np.exp(rng.uniform(np.log(r_min), np.log(r_max), k)),
+                 r_max * rng.uniform(size=k) ** (1 / n))
+    return r[:, None] * d
+
+
+def passes(sub, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """:func:`lqrtree.funnels.rollout.succeeds` for states X on their rows of ``sub`` (entered as
+    the policy enters them), decided early where it can be: a loop that, ``BASIN_AFTER_PERIODS``
+    periods after its row's time to go, stands without a fall in a set whose certificate
+    promises the success test (:meth:`lqrtree.goal.CycleGoal.promises`: the clock goal's basin,
+    the section goal's E_0 preimage) passes by that certificate; the others are run on to the
+    success test's horizon (a fall fails at once)."""
+    sys, goal = sub.system, sub.goal
+    if not hasattr(goal, "promises") or not len(X):
+        return succeeds(sub, X, rows, refine=True)
+    fl = sub.flat()
+    T1 = float(np.max(fl.tgo[rows])) + BASIN_AFTER_PERIODS * goal.period_s
+    if T1 >= sub.horizon():
+        return succeeds(sub, X, rows, refine=True)
+    roll = Tracker(sub).run(X, rows, T1, refine=True)
+    xe = roll.x[:, -1]
+    alive = ~roll.fallen & np.all(np.isfinite(xe), axis=1)
+    ok = np.zeros(len(X), bool)
+    ok[alive] = goal.promises(sys, xe[alive])
+    rest = alive & ~ok
+    if rest.any():
+        ok[rest] = succeeds(sub, X[rest], rows[rest], refine=True)
+    return ok | ~sys.admissible(X)
+
+
+def in_ellipsoid(Q: np.ndarray, rng, n_boundary: int, n_interior: int) -> np.ndarray:
+    """Points of {y' Q y <= 1} as the policy's test draws them (the unit ball's image under the
+    ellipsoid's affine map: on its boundary, then uniform in its volume).  Directions uniform in
+    y itself would leave the ends of its long axes, where the failures are, almost unsampled."""
+    d = rng.standard_normal((n_boundary, len(Q)))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.concatenate([boundary_points(Q, 1.0, d), ellipsoid_samples(Q, 1.0, n_interior, rng)])
+
+
+def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
+                  options: FittedOptions | None = None):
+    """The branch ``sols`` (TVLQR pieces ending at flat row ``target`` of ``tree``): (forms, rhos)
+    per piece (rho 1 on the rows of a certified block, 0 elsewhere), or None when the nominal
+    itself fails or the first block (the sample's own) is not certified; and what the test saw."""
+    opt = options or FittedOptions()
+    sys = tree.system
+    D = region_scale(sys)
+    sub, t_row = tree.down_from(target)
+    first_piece = len(sub.pieces)
+    sub.add_node(list(sols), [np.ones(len(s.t)) for s in sols], t_row, impacts=[True] * (len(sols) - 1))
+    fl = sub.flat()
+    first = int(fl.offsets[first_piece])
+    info = {"nominal": bool(passes(sub, fl.x0[first][None], np.array([first]))[0])}
+    if not info["nominal"]:
+        return None, info
+    pieces = range(first_piece, len(sub.pieces))
+    blocks = _blocks(fl, pieces, opt.blocks)
+    B, n = len(blocks), sys.n
+    Dinv = 1.0 / D
+
+    def forms_of(Q):
+        """Per piece, each row's form: its block's fit in x's units (the TVLQR's S where none)."""
+        out = []
+        for p in pieces:
+            lo = int(fl.offsets[p])
+            F = sub.pieces[p].sol.S.copy()
+            for b, rows in enumerate(blocks):
+                sel = rows[(rows >= lo) & (rows < lo + len(F))] - lo
+                if len(sel) and Q[b] is not None:
+                    F[sel] = Dinv[:, None] * Q[b] * Dinv[None, :]
+            out.append(F)
+        return out
+
+    def install(Q):
+        """The forms on ``sub``'s new pieces, so that its loops enter as the policy will (the
+        clock's refinement along the flow is measured in the funnel's form)."""
+        for p, F in zip(pieces, forms_of(Q)):
+            sub.pieces[p].form = F
+        sub.changed()
+
+    def run(rows_per_block, Y_per_block):
+        rows = np.concatenate(rows_per_block)
+        Y = np.concatenate(Y_per_block)
+        X = fl.x0[rows] + D * Y
+        ok = passes(sub, X, rows)
+        adm = sys.admissible(X)
+        cut = np.cumsum([len(y) for y in Y_per_block])[:-1]
+        return np.split(ok, cut), np.split(adm, cut)
+
+    rows_t = [b[rng.integers(len(b), size=opt.train)] for b in blocks]
+    Y_t = [_ball(rng, opt.train, n, opt.r_min, opt.radius) for _ in blocks]
+    ok_t, adm_t = run(rows_t, Y_t)
+    good = [y[o & a] for y, o, a in zip(Y_t, ok_t, adm_t)]
+    bad = [y[~o & a] for y, o, a in zip(Y_t, ok_t, adm_t)]
+    Q = [None] * B
+    done = np.zeros(B, bool)        # certified, or given up
+    certified = np.zeros(B, bool)
+    failed = 0
+    for rnd in range(opt.rounds + 1 + opt.shrinks):
+        todo = np.nonzero(~done)[0]
+        if not len(todo):
+            break
+        for b in todo:
+            refit = rnd <= opt.rounds
+            if refit:
+                try:
+                    Q[b] = fit_level(good[b], np.ones(len(good[b])), bad[b], opt.radius, 2).Q
+                except RuntimeError:       # the solver's numerical failure: shrink what was fitted
+                    info["sdp_failures"] = info.get("sdp_failures", 0) + 1
+                    refit = False
+            if not refit:
+                if Q[b] is None:
+                    done[b] = True         # nothing fitted at all: no funnel on this block
+                    continue
+                Q[b] = opt.shrink ** 2 * Q[b]      # the last tries: the radius shrunk each
+        todo = np.nonzero(~done)[0]
+        if not len(todo):
+            break
+        install(Q)
+        for k in (opt.confirm, opt.certify):       # the round's test, then the certificate's
+            nb = k - k // 3
+            rows_c = [blocks[b][rng.integers(len(blocks[b]), size=k)] for b in todo]
+            Y_c = [in_ellipsoid(Q[b], rng, nb, k - nb) for b in todo]
+            ok_c, adm_c = run(rows_c, Y_c)
+            passed = []
+            for b, y, o, a in zip(todo, Y_c, ok_c, adm_c):
+                if o.all():
+                    passed.append(b)
+                    continue
+                failed += int((~o).sum())
+                bad[b] = np.concatenate([bad[b], y[~o & a]])
+            todo = np.array(passed, dtype=int)
+            if not len(todo):
+                break
+        done[todo] = certified[todo] = True
+    info.update(blocks=B, certified=int(certified.sum()), failed=failed)
+    if not certified[0]:
+        return None, info
+    level = np.zeros(len(fl.t))
+    for b in np.nonzero(certified)[0]:
+        level[blocks[b]] = 1.0
+    return (forms_of(Q), [level[fl.offsets[p]:fl.offsets[p + 1]] for p in pieces]), info

@@ -1,0 +1,152 @@
+"""A walker's branch funnels fitted to its rollouts (lqrtree.funnels.fitted): certified forms that
+hold more than the TVLQR's S, states inside them that walk, their early verdicts the full test's,
+and tree files that keep them."""
+import numpy as np
+import pytest
+
+from lqrtree import planner
+from lqrtree.evaluation import rollouts, success
+from lqrtree.funnels.fitted import FittedOptions, fitted_funnel, passes, region_scale
+from lqrtree.funnels.geometry import ellipsoid_samples
+from lqrtree.funnels.rollout import goal_rollout_level, succeeds
+from lqrtree.planner import build_options
+from lqrtree.systems import get_system
+from lqrtree.tree import Tree, load
+
+
+@pytest.fixture(scope="module")
+def walker():
+    return get_system("compass-gait")
+
+
+@pytest.fixture(scope="module")
+def branch(walker, walker_goal):
+    """One branch onto the gait (a sample pushed off it), its funnel fitted to its rollouts."""
+    tree = Tree(walker, goal=walker_goal)
+    snap = planner.snapshot(tree, with_tree=True)
+    opts = build_options(walker, verifier="simulation", branch_funnel="fitted", leads_s=(0.3, 0.6, 0.9))
+    x_s = walker_goal.funnel.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
+    ext = planner.extend(walker, snap, x_s, [0, 1], opts)
+    assert ext.success, ext.reason
+    t = tree.copy()
+    t.commit = True                               # as a build with these funnels marks its tree
+    t.add_node(ext.sols, ext.rhos, ext.parent_row, impacts=[True] * (len(ext.sols) - 1), forms=ext.forms)
+    return tree, t, x_s, ext
+
+
+def _branch_rows(t):
+    fl = t.flat()
+    return fl, np.nonzero((np.array([t.pieces[p].node for p in fl.piece]) == 1) & (fl.rho > 0))[0]
+
+
+def test_a_fitted_funnel_is_certified_blockwise_and_holds_its_sample(walker, branch):
+    _, t, x_s, ext = branch
+    assert ext.forms is not None and len(ext.forms) == len(ext.sols)
+    for F, rho, sol in zip(ext.forms, ext.rhos, ext.sols):
+        assert F.shape == sol.S.shape
+        assert np.all(np.linalg.eigvalsh(F)[:, 0] > 0)
+        assert set(np.unique(rho)) <= {0.0, 1.0}
+        # the forms are the fit's, not the TVLQR's, which the branch keeps for its gains
+        assert not np.allclose(F, sol.S)
+    assert ext.rhos[0][0] == 1.0
+    fl = t.flat()
+    np.testing.assert_array_equal(fl.cost[-len(ext.sols[-1].t):], ext.sols[-1].S)
+    assert t.contains(x_s)
+
+
+def test_states_inside_a_fitted_funnel_walk_into_the_gait(walker, branch):
+    _, t, _, _ = branch
+    fl, rows = _branch_rows(t)
+    rng = np.random.default_rng(11)
+    X = []
+    while len(X) < 150:                           # fresh states, not the certificate's
+        r = rows[rng.integers(len(rows))]
+        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+        if walker.admissible(x) and t.contains(x):
+            X.append(x)
+    ok = success(t, rollouts(t, np.array(X)))
+    print("inside a fitted funnel: success", ok.mean())
+    # (before the certificate's rollouts entered in the fitted form and its draw filled the
+    # ellipsoid's volume, 5-10 % of such states failed: docs/walker.md)
+    assert ok.mean() >= 0.98
+
+
+def test_a_fitted_funnel_holds_more_than_the_riccati_shape_certified_on_the_same_branch(walker, branch):
+    tree, t, _, ext = branch
+    level, _ = goal_rollout_level(tree, ext.sols, ext.parent_row, np.random.default_rng(2))
+    assert level > 0
+    D = region_scale(walker)
+
+    def volume(F, rho):                           # in region units
+        Fr = D[:, None] * F * D[None, :]
+        return rho ** (walker.n / 2) / np.sqrt(np.linalg.det(Fr))
+
+    fitted = np.mean([volume(F[k], r[k]) for F, r in zip(ext.forms, ext.rhos) for k in range(len(r))])
+    riccati = np.mean([volume(s.S[k], level) for s in ext.sols for k in range(len(s.t))])
+    print(f"mean slice volume: fitted {fitted:.3g}, S at its rollout level {riccati:.3g}")
+    assert fitted > 3 * riccati
+
+
+def test_early_verdicts_by_the_goals_basin_are_the_full_tests(walker, branch):
+    tree, _, _, ext = branch
+    sub, t_row = tree.down_from(ext.parent_row)
+    first = len(sub.flat().t)
+    sub.add_node(ext.sols, [np.ones(len(s.t)) for s in ext.sols], t_row, impacts=[True] * (len(ext.sols) - 1))
+    fl = sub.flat()
+    rng = np.random.default_rng(5)
+    rows = rng.integers(first, len(fl.t), size=120)
+    d = rng.standard_normal((120, walker.n))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    X = fl.x0[rows] + region_scale(walker) * d * rng.uniform(0.02, 0.5, 120)[:, None]
+    full = succeeds(sub, X, rows, refine=True)
+    assert 0.1 < full.mean() < 0.95              # both verdicts are exercised
+    np.testing.assert_array_equal(passes(sub, X, rows), full)
+
+
+def test_the_certificates_draw_reaches_the_ends_of_a_long_ellipsoid():
+    from lqrtree.funnels.fitted import in_ellipsoid
+    Q = np.diag([1 / 0.01 ** 2, 1.0, 1 / 0.01 ** 2, 1 / 0.01 ** 2])   # one axis 100 times the others
+    Y = in_ellipsoid(Q, np.random.default_rng(0), 2000, 2000)
+    np.testing.assert_allclose(np.einsum("bi,ij,bj->b", Y[:2000], Q, Y[:2000]), 1.0, rtol=1e-9)
+    assert np.all(np.einsum("bi,ij,bj->b", Y[2000:], Q, Y[2000:]) <= 1.0 + 1e-9)
+    # as the ball's image: |y_1| > 0.8 on about 9 % of its boundary and 2.5 % of its volume
+    # (directions uniform in y put none of 2000 there: levelset.sample_set)
+    assert np.mean(np.abs(Y[:2000, 1]) > 0.8) > 0.05
+    assert np.mean(np.abs(Y[2000:, 1]) > 0.8) > 0.01
+
+
+def test_fitted_forms_survive_the_tree_file(walker, branch, tmp_path):
+    tree, t, _, _ = branch
+    tree.save(str(tmp_path / "plain.npz"))
+    with np.load(tmp_path / "plain.npz") as z:
+        assert "form" not in z.files              # a tree without fitted forms: the file as before
+    t.save(str(tmp_path / "tree.npz"))
+    back = load(str(tmp_path / "tree.npz"))
+    a, b = t.flat(), back.flat()
+    np.testing.assert_array_equal(a.S, b.S)
+    np.testing.assert_array_equal(a.cost, b.cost)
+    np.testing.assert_array_equal(a.rho, b.rho)
+    assert back.commit
+    assert [p.form is None for p in back.pieces] == [p.form is None for p in t.pieces]
+
+
+def test_a_block_whose_states_all_fail_has_no_funnel(walker, branch, monkeypatch):
+    tree, _, _, ext = branch
+    import lqrtree.funnels.fitted as fitted
+    calls = []
+
+    def nominal_only(sub, X, rows):               # only the nominal walks
+        calls.append(len(X))
+        return np.arange(len(X)) == 0 if len(calls) == 1 else np.zeros(len(X), bool)
+
+    monkeypatch.setattr(fitted, "passes", nominal_only)
+    out, info = fitted_funnel(tree, ext.sols, ext.parent_row, np.random.default_rng(0),
+                              FittedOptions(train=8, confirm=6, rounds=1, shrinks=1))
+    assert out is None and info["nominal"] and info["certified"] == 0
+
+
+def test_fitted_funnels_need_the_simulation_verifier(walker):
+    with pytest.raises(ValueError, match="simulation verifier"):
+        build_options(walker, branch_funnel="fitted")
+    with pytest.raises(ValueError, match="unknown branch funnel"):
+        build_options(walker, verifier="simulation", branch_funnel="round")
