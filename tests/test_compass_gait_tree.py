@@ -464,9 +464,13 @@ def test_compiled_walker_rollouts_are_the_numpy_ones(small_tree, walker, monkeyp
         return a, b, pol
 
     fast, slow = run(True), run(False)
-    for a, b in zip(fast[:2], slow[:2]):
+    # a loop that fell stays put with its input held and integrates no further, so the clock it
+    # carries into a later call is its fall's: its inputs there are compared only while alive
+    for a, b, alive in zip(fast[:2], slow[:2], (np.ones(len(X), bool), ~fast[0].fallen)):
         np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.u[alive], b.u[alive], rtol=0, atol=1e-9)
+        dead = a.fallen & alive
+        np.testing.assert_allclose(a.u[dead, -1], b.u[dead, -1], rtol=0, atol=1e-9)
         np.testing.assert_array_equal(a.impacts, b.impacts)
         np.testing.assert_array_equal(a.fallen, b.fallen)
         for s, t in zip(a.impact_times, b.impact_times):

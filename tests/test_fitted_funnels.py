@@ -13,6 +13,8 @@ from lqrtree.planner import build_options
 from lqrtree.systems import get_system
 from lqrtree.tree import Tree, load
 
+from drake_walker import walks_in_drake
+
 
 @pytest.fixture(scope="module")
 def walker():
@@ -85,6 +87,23 @@ def test_a_fitted_funnel_holds_more_than_the_riccati_shape_certified_on_the_same
     riccati = np.mean([volume(s.S[k], level) for s in ext.sols for k in range(len(s.t))])
     print(f"mean slice volume: fitted {fitted:.3g}, S at its rollout level {riccati:.3g}")
     assert fitted > 3 * riccati
+
+
+@pytest.mark.slow
+def test_states_inside_a_fitted_funnel_walk_in_drakes_simulator(walker, branch):
+    """Issue 22: states inside the fitted funnel, in Drake's own CompassGait and Simulator under
+    the tree's controller, keep walking (at least 0.99 of them: here all)."""
+    _, t, _, _ = branch
+    fl, rows = _branch_rows(t)
+    rng = np.random.default_rng(21)
+    X = []
+    while len(X) < 30:
+        r = rows[rng.integers(len(rows))]
+        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+        if walker.admissible(x) and t.contains(x):
+            X.append(x)
+    ok = np.array([walks_in_drake(walker, t, x) for x in X])
+    assert ok.mean() >= 0.99, f"{(~ok).sum()} of {len(X)} fell or stopped in Drake's simulator"
 
 
 def test_early_verdicts_by_the_goals_basin_are_the_full_tests(walker, branch):

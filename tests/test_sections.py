@@ -11,7 +11,7 @@ from lqrtree.goal import SectionGoal
 from lqrtree.systems import get_system
 from lqrtree.tree import Tree, load
 
-from drake_walker import run_in_drake
+from drake_walker import walks_in_drake
 
 
 @pytest.fixture(scope="module")
@@ -89,16 +89,6 @@ def test_states_in_the_preimage_walk_into_the_gait_and_the_tree_keeps_the_goal(w
     assert u.shape == (1,) and np.isfinite(u).all() and ctrl.piece == 0
 
 
-def _walks_in_drake(walker, tree, x0, periods: int = 10) -> bool:
-    """Drake's own CompassGait (flat ground) and Simulator, the tree's controller at the system's
-    control rate seeing only (t, x): no fall and about ``periods`` steps in ``periods`` periods."""
-    ctrl = tree.controller()
-    ctrl.reset()
-    x_end, travel = run_in_drake(walker, ctrl, x0, walker.control_dt, periods * float(tree.goal.funnel.t[-1]))
-    steps = travel / tree.goal.gait_step(walker)
-    return bool(not walker.fallen(x_end) and walker.hip_height(x_end) > 0.9 and steps >= periods - 1.5)
-
-
 @pytest.mark.slow
 def test_states_in_the_goals_funnel_walk_in_drakes_simulator(walker, section_goal):
     """Issue 22: states inside the section goal's funnel (E_0's preimage), run in Drake's own
@@ -108,5 +98,5 @@ def test_states_in_the_goals_funnel_walk_in_drakes_simulator(walker, section_goa
     X = walker.sample_states(walker.eval_region, np.random.default_rng([4, 4]), 1500)
     X = X[goal.claims(walker, X)][:40]
     assert len(X) >= 20
-    ok = np.array([_walks_in_drake(walker, tree, x) for x in X])
+    ok = np.array([walks_in_drake(walker, tree, x) for x in X])
     assert ok.mean() >= 0.99, f"{(~ok).sum()} of {len(X)} fell or stopped in Drake's simulator"

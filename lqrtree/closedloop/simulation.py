@@ -127,9 +127,13 @@ def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0
     fallen = np.zeros(B, dtype=bool)
     for k in range(steps):
         u = policy(T[k], x)
+        if stop_on_fall and sys.hybrid and k and fallen.any():
+            u[fallen] = us[fallen, k - 1]        # a frozen walker's input is held
         us[:, k] = u
         if sys.hybrid:
             x, hit, frac = step_hybrid(sys, x, u, dt)
+            if stop_on_fall:
+                hit &= ~fallen                   # and it strikes no more
             impacts += hit
             for i in np.nonzero(hit)[0]:
                 times[i].append(T[k] + frac[i] * dt)

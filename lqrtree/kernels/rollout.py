@@ -151,6 +151,16 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
             fell = fell or bad
             for j in range(n):
                 xs[i, k + 1, j] = x[j]
+            if fell and freeze:
+                # a frozen loop stays put, its input held and no strike counted: the rest of its
+                # rollout is known without integrating it (simulate does the same)
+                for kk in range(k + 2, steps + 1):
+                    for j in range(n):
+                        xs[i, kk, j] = x[j]
+                for kk in range(k + 1, steps):
+                    for j in range(m):
+                        us[i, kk, j] = u[j]
+                break
         piece[i], offset[i], tprev[i], known[i] = pc, off, tp, kn
         fallen[i] = fell
         if steps:
