@@ -106,7 +106,9 @@ def simulate(sys: System, policy, x0: np.ndarray, duration: float, dt: float = 0
              stop_on_fall: bool = True) -> Rollout:
     """Run ``policy(t, X) -> U`` (batched over rows of X) from the states ``x0`` (B, n).  A policy
     with a ``compiled_rollout`` (a walker's tree policy without re-look-ups) runs noise-free
-    rollouts itself, in one compiled loop with this function's arithmetic."""
+    rollouts itself, in one compiled loop with this function's arithmetic.  With
+    ``stop_on_fall`` a walker that falls stays put: its state frozen, its input held, no strike
+    counted (the compiled loop then stops integrating it)."""
     x = np.atleast_2d(np.asarray(x0, float)).copy()
     fast = getattr(policy, "compiled_rollout", None)
     if fast is not None and sigma == 0:
