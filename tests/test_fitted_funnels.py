@@ -56,17 +56,22 @@ def test_a_fitted_funnel_is_certified_blockwise_and_holds_its_sample(walker, bra
     assert t.contains(x_s)
 
 
-def test_states_inside_a_fitted_funnel_walk_into_the_gait(walker, branch):
-    _, t, _, _ = branch
+def _inside_branch(walker, t, k: int, seed: int) -> np.ndarray:
+    """k fresh states (not the certificate's) uniformly in random rows' slices of branch 1."""
     fl, rows = _branch_rows(t)
-    rng = np.random.default_rng(11)
+    rng = np.random.default_rng(seed)
     X = []
-    while len(X) < 150:                           # fresh states, not the certificate's
+    while len(X) < k:
         r = rows[rng.integers(len(rows))]
         x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
         if walker.admissible(x) and t.contains(x):
             X.append(x)
-    ok = success(t, rollouts(t, np.array(X)))
+    return np.array(X)
+
+
+def test_states_inside_a_fitted_funnel_walk_into_the_gait(walker, branch):
+    _, t, _, _ = branch
+    ok = success(t, rollouts(t, _inside_branch(walker, t, 150, 11)))
     print("inside a fitted funnel: success", ok.mean())
     # (before the certificate's rollouts entered in the fitted form and its draw filled the
     # ellipsoid's volume, 5-10 % of such states failed: docs/walker.md)
@@ -94,14 +99,7 @@ def test_states_inside_a_fitted_funnel_walk_in_drakes_simulator(walker, branch):
     """Issue 22: states inside the fitted funnel, in Drake's own CompassGait and Simulator under
     the tree's controller, keep walking (at least 0.99 of them: here all)."""
     _, t, _, _ = branch
-    fl, rows = _branch_rows(t)
-    rng = np.random.default_rng(21)
-    X = []
-    while len(X) < 30:
-        r = rows[rng.integers(len(rows))]
-        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
-        if walker.admissible(x) and t.contains(x):
-            X.append(x)
+    X = _inside_branch(walker, t, 30, 21)
     ok = np.array([walks_in_drake(walker, t, x) for x in X])
     assert ok.mean() >= 0.99, f"{(~ok).sum()} of {len(X)} fell or stopped in Drake's simulator"
 
