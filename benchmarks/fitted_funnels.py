@@ -19,7 +19,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import git_rev, machine, write_json  # noqa: E402
 
-from lqrtree.funnels.fitted import FittedOptions, fitted_funnel, region_scale  # noqa: E402
+from lqrtree.funnels.fitted import FittedOptions, fitted_funnel  # noqa: E402
+from lqrtree.funnels.geometry import region_scale  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
 
 VARIANTS = {

@@ -6,8 +6,8 @@ import pytest
 
 from lqrtree import planner
 from lqrtree.evaluation import rollouts, success
-from lqrtree.funnels.fitted import FittedOptions, fitted_funnel, passes, region_scale
-from lqrtree.funnels.geometry import ellipsoid_samples
+from lqrtree.funnels.fitted import FittedOptions, fitted_funnel, passes
+from lqrtree.funnels.geometry import ellipsoid_samples, region_scale
 from lqrtree.funnels.rollout import goal_rollout_level, succeeds
 from lqrtree.planner import build_options
 from lqrtree.systems import get_system

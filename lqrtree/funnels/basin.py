@@ -10,7 +10,7 @@ from ..closedloop.tracking import Tracker
 from ..control import GridSolution
 from ..goal.cycle import CycleGoal
 from ..systems.base import System
-from .geometry import boundary_points, ellipsoid_samples, unit_directions
+from .geometry import boundary_points, ellipsoid_samples, region_scale, unit_directions
 
 
 def basin_shape(sys: System, sol: GridSolution) -> GridSolution:
@@ -20,7 +20,7 @@ def basin_shape(sys: System, sol: GridSolution) -> GridSolution:
     directions that the hip torque cannot reach in one step; this one holds far more of the
     states near the gait at a level whose states all reach the core (docs/walker.md)."""
     G, n = len(sol.t), sys.n
-    margin = np.asarray(getattr(sys, "REGION_MARGIN", np.ones(n)), float)
+    margin = region_scale(sys)
     S = np.broadcast_to(np.diag(1.0 / margin ** 2), (G, n, n)).copy()
     return GridSolution(sol.t, sol.x0, sol.u0, sol.xd0, S, np.zeros_like(S), sol.K)
 

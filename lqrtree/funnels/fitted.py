@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..closedloop.tracking import Tracker
-from .geometry import boundary_points, ellipsoid_samples
+from .geometry import boundary_points, ellipsoid_samples, region_scale
 from .levelset import fit_level
 from .rollout import succeeds
 
@@ -39,7 +39,7 @@ class FittedOptions:
 
     #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
     blocks: int = 4
-    #: training states per block, at log-uniform radii in [r_min, radius] (region units)
+    #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
     train: int = 48
     #: fresh states per block and round that must all pass
     confirm: int = 48
@@ -53,11 +53,6 @@ class FittedOptions:
     #: the largest half-axis of a block's ellipsoid [region units], and the training draws' reach
     radius: float = 1.5
     r_min: float = 0.02
-
-
-def region_scale(sys) -> np.ndarray:
-    """The region's margins D (a walker's REGION_MARGIN): the unit of a form's fit."""
-    return np.asarray(getattr(sys, "REGION_MARGIN", np.ones(sys.n)), float)
 
 
 def _blocks(fl, pieces: range, k: int) -> list[np.ndarray]:

@@ -9,6 +9,12 @@ import numpy as np
 from ..systems.base import System
 
 
+def region_scale(sys: System) -> np.ndarray:
+    """The sampling region's margins D per coordinate (a walker's ``REGION_MARGIN``; ones where a
+    system has none): the unit in which sets fitted around a nominal are measured."""
+    return np.asarray(getattr(sys, "REGION_MARGIN", np.ones(sys.n)), float)
+
+
 def closed_loop_vdot(sys: System, xbar: np.ndarray, x0: np.ndarray, u0: np.ndarray,
                      xd0: np.ndarray, S: np.ndarray, Sdot: np.ndarray, K: np.ndarray) -> np.ndarray:
     """dV/dt = 2 xbar' S (f(x0 + xbar, sat(u0 - K xbar)) - xd0) + xbar' Sdot xbar, true dynamics,

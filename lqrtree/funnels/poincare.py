@@ -27,6 +27,7 @@ from ..closedloop.chain import Chain
 from ..closedloop.simulation import rk4_held, simulate
 from ..closedloop.tracking import Tracker
 from ..systems.base import System
+from .geometry import region_scale
 from .levelset import LevelSet, fit_invariant_set, in_scaled, sample_set
 
 
@@ -50,7 +51,7 @@ class GuardSection:
     @classmethod
     def of(cls, goal: Chain) -> "GuardSection":
         sys, sol = goal.system, goal.pieces[0].sol
-        D = np.asarray(getattr(sys, "REGION_MARGIN", np.ones(sys.n)), float)
+        D = region_scale(sys)
         return cls(goal, D, plane_basis(D, sys.guard_gradient(sol.x0[-1])))
 
     @property
