@@ -24,11 +24,14 @@ from lqrtree.funnels.geometry import region_scale  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
 
 VARIANTS = {
-    "radius 0.6, 2 refits, 3 halvings": FittedOptions(radius=0.6, rounds=2, shrinks=3, shrink=2.0),
-    "radius 0.6, 4 refits, shrink 1.3": FittedOptions(radius=0.6, rounds=4, shrinks=4, shrink=1.3),
-    "radius 1.0, 4 refits, shrink 1.3": FittedOptions(radius=1.0, rounds=4, shrinks=5, shrink=1.3),
-    "radius 1.5, 4 refits, shrink 1.3 (default)": FittedOptions(),
-    "radius 2.0, 6 refits, shrink 1.2": FittedOptions(radius=2.0, rounds=6, shrinks=8, shrink=1.2),
+    "the first fit: 48 training states, a failure excluded at itself, passing tests not kept":
+        FittedOptions(train=48, margin=1.0, keep_passing=False),
+    "48 training states": FittedOptions(train=48),
+    "failures excluded at themselves (margin 1)": FittedOptions(margin=1.0),
+    "passing tests not kept": FittedOptions(keep_passing=False),
+    "margin 1.6": FittedOptions(margin=1.6),
+    "radius 1.0": FittedOptions(radius=1.0),
+    "the default (144 training states, margin 1.4, passing tests kept, radius 1.5)": FittedOptions(),
 }
 
 

@@ -40,7 +40,7 @@ class FittedOptions:
     #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
     blocks: int = 4
     #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
-    train: int = 48
+    train: int = 144
     #: fresh states per block and round that must all pass
     confirm: int = 48
     #: then, once a block passes, fresh states that must all pass for its certificate (a third
@@ -53,6 +53,11 @@ class FittedOptions:
     #: the largest half-axis of a block's ellipsoid [region units], and the training draws' reach
     radius: float = 1.5
     r_min: float = 0.02
+    #: a counterexample y found by a test excludes y / margin from the next fit (a failure's
+    #: neighbourhood fails too; the fit alone would put its boundary just past y)
+    margin: float = 1.4
+    #: the tests' passing states join the next fit's training states (they pull its boundary out)
+    keep_passing: bool = True
 
 
 def _blocks(fl, pieces: range, k: int) -> list[np.ndarray]:
@@ -194,11 +199,13 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
             ok_c, adm_c = run(rows_c, Y_c)
             passed = []
             for b, y, o, a in zip(todo, Y_c, ok_c, adm_c):
+                if opt.keep_passing:
+                    good[b] = np.concatenate([good[b], y[o & a]])
                 if o.all():
                     passed.append(b)
                     continue
                 failed += int((~o).sum())
-                bad[b] = np.concatenate([bad[b], y[~o & a]])
+                bad[b] = np.concatenate([bad[b], y[~o & a] / opt.margin])
             todo = np.array(passed, dtype=int)
             if not len(todo):
                 break
