@@ -162,54 +162,64 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
         cut = np.cumsum([len(y) for y in Y_per_block])[:-1]
         return np.split(ok, cut), np.split(adm, cut)
 
-    rows_t = [b[rng.integers(len(b), size=opt.train)] for b in blocks]
-    Y_t = [_ball(rng, opt.train, n, opt.r_min, opt.radius) for _ in blocks]
-    ok_t, adm_t = run(rows_t, Y_t)
-    good = [y[o & a] for y, o, a in zip(Y_t, ok_t, adm_t)]
-    bad = [y[~o & a] for y, o, a in zip(Y_t, ok_t, adm_t)]
     Q = [None] * B
-    done = np.zeros(B, bool)        # certified, or given up
+    good, bad = [None] * B, [None] * B
     certified = np.zeros(B, bool)
     failed = 0
-    for rnd in range(opt.rounds + 1 + opt.shrinks):
-        todo = np.nonzero(~done)[0]
-        if not len(todo):
-            break
-        for b in todo:
-            refit = rnd <= opt.rounds
-            if refit:
-                try:
-                    Q[b] = fit_level(good[b], np.ones(len(good[b])), bad[b], opt.radius, 2).Q
-                except RuntimeError:       # the solver's numerical failure: shrink what was fitted
-                    info["sdp_failures"] = info.get("sdp_failures", 0) + 1
-                    refit = False
-            if not refit:
-                if Q[b] is None:
-                    done[b] = True         # nothing fitted at all: no funnel on this block
-                    continue
-                Q[b] = opt.shrink ** 2 * Q[b]      # the last tries: the radius shrunk each
-        todo = np.nonzero(~done)[0]
-        if not len(todo):
-            break
-        install(Q)
-        for k in (opt.confirm, opt.certify):       # the round's test, then the certificate's
-            nb = k - k // 3
-            rows_c = [blocks[b][rng.integers(len(blocks[b]), size=k)] for b in todo]
-            Y_c = [in_ellipsoid(Q[b], rng, nb, k - nb) for b in todo]
-            ok_c, adm_c = run(rows_c, Y_c)
-            passed = []
-            for b, y, o, a in zip(todo, Y_c, ok_c, adm_c):
-                if opt.keep_passing:
-                    good[b] = np.concatenate([good[b], y[o & a]])
-                if o.all():
-                    passed.append(b)
-                    continue
-                failed += int((~o).sum())
-                bad[b] = np.concatenate([bad[b], y[~o & a] / opt.margin])
-            todo = np.array(passed, dtype=int)
+
+    def certify(which: list[int]):
+        """Train, fit and test the blocks ``which`` together (one batch of rollouts per step)."""
+        nonlocal failed
+        rows_t = [blocks[b][rng.integers(len(blocks[b]), size=opt.train)] for b in which]
+        Y_t = [_ball(rng, opt.train, n, opt.r_min, opt.radius) for _ in which]
+        ok_t, adm_t = run(rows_t, Y_t)
+        for b, y, o, a in zip(which, Y_t, ok_t, adm_t):
+            good[b], bad[b] = y[o & a], y[~o & a]
+        done = np.ones(B, bool)         # certified, given up, or not in ``which``
+        done[which] = False
+        for rnd in range(opt.rounds + 1 + opt.shrinks):
+            todo = np.nonzero(~done)[0]
             if not len(todo):
                 break
-        done[todo] = certified[todo] = True
+            for b in todo:
+                refit = rnd <= opt.rounds
+                if refit:
+                    try:
+                        Q[b] = fit_level(good[b], np.ones(len(good[b])), bad[b], opt.radius, 2).Q
+                    except RuntimeError:       # the solver's numerical failure: shrink what was fitted
+                        info["sdp_failures"] = info.get("sdp_failures", 0) + 1
+                        refit = False
+                if not refit:
+                    if Q[b] is None:
+                        done[b] = True         # nothing fitted at all: no funnel on this block
+                        continue
+                    Q[b] = opt.shrink ** 2 * Q[b]      # the last tries: the radius shrunk each
+            todo = np.nonzero(~done)[0]
+            if not len(todo):
+                break
+            install(Q)
+            for k in (opt.confirm, opt.certify):       # the round's test, then the certificate's
+                nb = k - k // 3
+                rows_c = [blocks[b][rng.integers(len(blocks[b]), size=k)] for b in todo]
+                Y_c = [in_ellipsoid(Q[b], rng, nb, k - nb) for b in todo]
+                ok_c, adm_c = run(rows_c, Y_c)
+                passed = []
+                for b, y, o, a in zip(todo, Y_c, ok_c, adm_c):
+                    if opt.keep_passing:
+                        good[b] = np.concatenate([good[b], y[o & a]])
+                    if o.all():
+                        passed.append(b)
+                        continue
+                    failed += int((~o).sum())
+                    bad[b] = np.concatenate([bad[b], y[~o & a] / opt.margin])
+                todo = np.array(passed, dtype=int)
+                if not len(todo):
+                    break
+            done[todo] = certified[todo] = True
+
+    certify([0])                        # the sample's own block first: without it, no branch
+    if certified[0] and B > 1:
+        certify(list(range(1, B)))
     info.update(blocks=B, certified=int(certified.sum()), failed=failed)
     if not certified[0]:
         return None, info
