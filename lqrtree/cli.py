@@ -106,10 +106,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="continue the build checkpointed in DIR (same seed, options and workers)")
     b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None, metavar="S",
                    help="stop after S seconds of wall time even if not converged (default: none)")
-    b.add_argument("--goal-funnel", choices=["time", "sections", "transverse"], default=None,
-                   help="walkers: the goal's funnel indexed by the cycle's clock (default), certified on "
-                        "its post-impact section (docs/walker.md), or indexed by phase in transverse "
-                        "coordinates (docs/transverse.md)")
+    b.add_argument("--goal-funnel", choices=["time", "fitted", "sections", "transverse"], default=None,
+                   help="walkers: the goal's funnel indexed by the cycle's clock (default), the same with "
+                        "its basin fitted to the gait's rollouts, certified on its post-impact section "
+                        "(docs/walker.md), or indexed by phase in transverse coordinates (docs/transverse.md)")
     b.add_argument("--goal-end", choices=["point", "phase"], default=None,
                    help="walkers: a branch onto the gait ends at its point a lead ahead, or anywhere "
                         "near it (free phase; docs/walker.md)")

@@ -175,7 +175,7 @@ def _goal(data: dict, meta: dict, pieces: list[Piece], system: System) -> Goal:
         cS = treefile.floats(data, "goal_core_S", (G, system.n, system.n))
         treefile.check_forms(cS, "the goal's core form 'goal_core_S'")
         core = (cS, float(meta["goal_core_level"]))
-    return CycleGoal(first.sol, first.rho, core, info)
+    return CycleGoal(first.sol, first.rho, core, info, form=first.form)
 
 
 def _system(meta: dict) -> System:

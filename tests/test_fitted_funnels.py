@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 
 from lqrtree import planner
-from lqrtree.evaluation import rollouts, success
-from lqrtree.funnels.fitted import FittedOptions, fitted_funnel, passes
+from lqrtree.evaluation import region_states, rollouts, success
+from lqrtree.funnels.fitted import FittedOptions, fitted_basin, fitted_funnel, passes
 from lqrtree.funnels.geometry import ellipsoid_samples, region_scale
 from lqrtree.funnels.rollout import goal_rollout_level, succeeds
+from lqrtree.goal.cycle import CycleGoal
 from lqrtree.planner import build_options
 from lqrtree.systems import get_system
 from lqrtree.tree import Tree, load
@@ -167,3 +168,46 @@ def test_fitted_funnels_need_the_simulation_verifier(walker):
         build_options(walker, branch_funnel="fitted")
     with pytest.raises(ValueError, match="unknown branch funnel"):
         build_options(walker, verifier="simulation", branch_funnel="round")
+
+
+@pytest.fixture(scope="module")
+def fitted_goal(walker, walker_goal):
+    """The gait's basin fitted to its controller's rollouts (8 blocks here, 32 by default: the
+    test's minute)."""
+    form, rho, info = fitted_basin(walker, walker_goal, np.random.default_rng(0), FittedOptions(goal_blocks=8))
+    assert info["certified"] >= 6, info
+    return CycleGoal(walker_goal.funnel, rho, walker_goal.core, walker_goal.info, form=form)
+
+
+def test_a_fitted_basin_holds_far_more_of_the_region_than_the_basin(walker, walker_goal, fitted_goal):
+    X = region_states(walker, 1000, 4)
+    adm = walker.admissible(X)
+    old = (walker_goal.holds(walker, X, "basin") & adm).mean()
+    new = (fitted_goal.holds(walker, X, "basin") & adm).mean()
+    print(f"region states in the basin: {old:.3f}, in the fitted basin {new:.3f}")
+    assert new >= 0.01 and new >= 5 * old
+
+
+def test_states_inside_the_fitted_basin_walk_under_the_gaits_controller(walker, fitted_goal):
+    """Fresh states (not the certificate's) uniformly inside the fitted basin's slices."""
+    tree = Tree(walker, goal=fitted_goal)
+    fl, rng, X = tree.flat(), np.random.default_rng(5), []
+    while len(X) < 150:
+        r = int(rng.integers(len(fl.t)))
+        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+        if walker.admissible(x):
+            X.append(x)
+    X = np.array(X)
+    assert fitted_goal.holds(walker, X, "basin").mean() >= 0.95     # the goal's own test agrees
+    ok = success(tree, rollouts(tree, X, root_only=True))
+    print("inside the fitted basin: success", ok.mean())
+    assert ok.mean() >= 0.98
+
+
+def test_a_fitted_basin_survives_the_tree_file(walker, fitted_goal, tmp_path):
+    Tree(walker, goal=fitted_goal).save(str(tmp_path / "tree.npz"))
+    back = load(str(tmp_path / "tree.npz")).goal
+    np.testing.assert_array_equal(back.form, fitted_goal.form)
+    np.testing.assert_array_equal(back.funnel.S, fitted_goal.funnel.S)     # the branches' final cost
+    X = region_states(walker, 200, 6)
+    np.testing.assert_array_equal(back.holds(walker, X, "basin"), fitted_goal.holds(walker, X, "basin"))

@@ -20,10 +20,11 @@ arXiv 2306.02832), ln(T/beta)/certify over the T tests a block may take; the dra
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..closedloop.chain import Chain, Piece
 from ..closedloop.tracking import Tracker
 from .geometry import boundary_points, ellipsoid_samples, region_scale
 from .levelset import fit_level
@@ -39,6 +40,9 @@ class FittedOptions:
 
     #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
     blocks: int = 4
+    #: blocks of the gait's rows for its fitted basin (:func:`fitted_basin`), and their reach
+    goal_blocks: int = 32
+    goal_radius: float = 2.5
     #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
     train: int = 144
     #: fresh states per block and round that must all pass
@@ -112,64 +116,52 @@ def in_ellipsoid(Q: np.ndarray, rng, n_boundary: int, n_interior: int) -> np.nda
     return np.concatenate([boundary_points(Q, 1.0, d), ellipsoid_samples(Q, 1.0, n_interior, rng)])
 
 
-def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
-                  options: FittedOptions | None = None):
-    """The branch ``sols`` (TVLQR pieces ending at flat row ``target`` of ``tree``): (forms, rhos)
-    per piece (rho 1 on the rows of a certified block, 0 elsewhere), or None when the nominal
-    itself fails or the first block (the sample's own) is not certified; and what the test saw."""
-    opt = options or FittedOptions()
-    sys = tree.system
-    D = region_scale(sys)
-    sub, t_row = tree.down_from(target)
-    first_piece = len(sub.pieces)
-    sub.add_node(list(sols), [np.ones(len(s.t)) for s in sols], t_row, impacts=[True] * (len(sols) - 1))
+def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarray],
+               rng: np.random.Generator, opt: FittedOptions, judge=passes, first_alone: bool = True):
+    """The engine of the fitted funnels: on each block of flat rows of ``sub`` (inside its
+    ``pieces``) an ellipsoid in region units, trained, fitted, tested and certified by ``judge``
+    (module docstring).  ``base``: each piece's form where no block is certified.  Returns (forms
+    per piece, certified per block, info); with ``first_alone`` the first block is certified
+    before the others, which are not tried when it fails."""
+    sys = sub.system
     fl = sub.flat()
-    first = int(fl.offsets[first_piece])
-    info = {"nominal": bool(passes(sub, fl.x0[first][None], np.array([first]))[0])}
-    if not info["nominal"]:
-        return None, info
-    pieces = range(first_piece, len(sub.pieces))
-    blocks = _blocks(fl, pieces, opt.blocks)
-    B, n = len(blocks), sys.n
+    D = region_scale(sys)
     Dinv = 1.0 / D
+    B, n = len(blocks), sys.n
+    Q = [None] * B
+    good, bad = [None] * B, [None] * B
+    certified = np.zeros(B, bool)
+    info = {"failed": 0}
 
-    def forms_of(Q):
-        """Per piece, each row's form: its block's fit in x's units (the TVLQR's S where none)."""
+    def forms_of(only_certified: bool):
+        """Per piece, each row's form: its block's fit in x's units (``base`` where none)."""
         out = []
-        for p in pieces:
+        for p, F0 in zip(pieces, base):
             lo = int(fl.offsets[p])
-            F = sub.pieces[p].sol.S.copy()
+            F = F0.copy()
             for b, rows in enumerate(blocks):
                 sel = rows[(rows >= lo) & (rows < lo + len(F))] - lo
-                if len(sel) and Q[b] is not None:
+                if len(sel) and Q[b] is not None and (certified[b] or not only_certified):
                     F[sel] = Dinv[:, None] * Q[b] * Dinv[None, :]
             out.append(F)
         return out
 
-    def install(Q):
-        """The forms on ``sub``'s new pieces, so that its loops enter as the policy will (the
+    def install():
+        """The forms on ``sub``'s pieces, so that its loops enter as the policy will (the
         clock's refinement along the flow is measured in the funnel's form)."""
-        for p, F in zip(pieces, forms_of(Q)):
+        for p, F in zip(pieces, forms_of(False)):
             sub.pieces[p].form = F
         sub.changed()
 
     def run(rows_per_block, Y_per_block):
         rows = np.concatenate(rows_per_block)
-        Y = np.concatenate(Y_per_block)
-        X = fl.x0[rows] + D * Y
-        ok = passes(sub, X, rows)
-        adm = sys.admissible(X)
+        X = fl.x0[rows] + D * np.concatenate(Y_per_block)
+        ok, adm = judge(sub, X, rows), sys.admissible(X)
         cut = np.cumsum([len(y) for y in Y_per_block])[:-1]
         return np.split(ok, cut), np.split(adm, cut)
 
-    Q = [None] * B
-    good, bad = [None] * B, [None] * B
-    certified = np.zeros(B, bool)
-    failed = 0
-
     def certify(which: list[int]):
         """Train, fit and test the blocks ``which`` together (one batch of rollouts per step)."""
-        nonlocal failed
         rows_t = [blocks[b][rng.integers(len(blocks[b]), size=opt.train)] for b in which]
         Y_t = [_ball(rng, opt.train, n, opt.r_min, opt.radius) for _ in which]
         ok_t, adm_t = run(rows_t, Y_t)
@@ -178,10 +170,7 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
         done = np.ones(B, bool)         # certified, given up, or not in ``which``
         done[which] = False
         for rnd in range(opt.rounds + 1 + opt.shrinks):
-            todo = np.nonzero(~done)[0]
-            if not len(todo):
-                break
-            for b in todo:
+            for b in np.nonzero(~done)[0]:
                 refit = rnd <= opt.rounds
                 if refit:
                     try:
@@ -197,7 +186,7 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
             todo = np.nonzero(~done)[0]
             if not len(todo):
                 break
-            install(Q)
+            install()
             for k in (opt.confirm, opt.certify):       # the round's test, then the certificate's
                 nb = k - k // 3
                 rows_c = [blocks[b][rng.integers(len(blocks[b]), size=k)] for b in todo]
@@ -210,20 +199,67 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
                     if o.all():
                         passed.append(b)
                         continue
-                    failed += int((~o).sum())
+                    info["failed"] += int((~o).sum())
                     bad[b] = np.concatenate([bad[b], y[~o & a] / opt.margin])
                 todo = np.array(passed, dtype=int)
                 if not len(todo):
                     break
             done[todo] = certified[todo] = True
 
-    certify([0])                        # the sample's own block first: without it, no branch
-    if certified[0] and B > 1:
-        certify(list(range(1, B)))
-    info.update(blocks=B, certified=int(certified.sum()), failed=failed)
+    if first_alone:
+        certify([0])                    # the sample's own block first: without it, no branch
+        if certified[0] and B > 1:
+            certify(list(range(1, B)))
+    else:
+        certify(list(range(B)))
+    forms = forms_of(True)
+    for p, F in zip(pieces, forms):     # what is installed is what was certified
+        sub.pieces[p].form = F
+    sub.changed()
+    info.update(blocks=B, certified=int(certified.sum()))
+    return forms, certified, info
+
+
+def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
+                  options: FittedOptions | None = None):
+    """The branch ``sols`` (TVLQR pieces ending at flat row ``target`` of ``tree``): (forms, rhos)
+    per piece (rho 1 on the rows of a certified block, 0 elsewhere), or None when the nominal
+    itself fails or the first block (the sample's own) is not certified; and what the test saw."""
+    opt = options or FittedOptions()
+    sub, t_row = tree.down_from(target)
+    first_piece = len(sub.pieces)
+    sub.add_node(list(sols), [np.ones(len(s.t)) for s in sols], t_row, impacts=[True] * (len(sols) - 1))
+    fl = sub.flat()
+    first = int(fl.offsets[first_piece])
+    info = {"nominal": bool(passes(sub, fl.x0[first][None], np.array([first]))[0])}
+    if not info["nominal"]:
+        return None, info
+    pieces = range(first_piece, len(sub.pieces))
+    blocks = _blocks(fl, pieces, opt.blocks)
+    forms, certified, finfo = fit_blocks(sub, pieces, blocks, [s.sol.S for s in sub.pieces[first_piece:]], rng, opt)
+    info.update(finfo)
     if not certified[0]:
         return None, info
     level = np.zeros(len(fl.t))
     for b in np.nonzero(certified)[0]:
         level[blocks[b]] = 1.0
-    return (forms_of(Q), [level[fl.offsets[p]:fl.offsets[p + 1]] for p in pieces]), info
+    return (forms, [level[fl.offsets[p]:fl.offsets[p + 1]] for p in pieces]), info
+
+
+def fitted_basin(system, goal, rng: np.random.Generator, options: FittedOptions | None = None):
+    """A cycle goal's basin fitted to the gait controller's rollouts (``--goal-funnel fitted``):
+    on ``goal_blocks`` blocks of the gait's rows, the same fit, tests and certificate as a
+    branch's, each test state entered on its row of the gait and judged by :func:`passes` with
+    the goal's own basin (its certificate promises the core).  Where a block is not certified the
+    form is the basin's own, divided by its level.  Returns (form on the gait's rows, level 1 on
+    every row, info)."""
+    opt = options or FittedOptions()
+    opt = replace(opt, radius=opt.goal_radius)
+    sol, rho = goal.funnel, np.asarray(goal.rho, float)
+    base = sol.S / rho[:, None, None]
+    chain = Chain(system, [Piece(sol, np.ones(len(rho)), 0, next_piece=0, next_index=0, impact=True,
+                                 form=base.copy())], goal)
+    blocks = _blocks(chain.flat(), range(1), opt.goal_blocks)
+    forms, certified, info = fit_blocks(chain, range(1), blocks, [base], rng, opt, first_alone=False)
+    info.update(verifier="rollouts into the basin (lqrtree.funnels.fitted)", blocks_certified=int(certified.sum()))
+    return forms[0], np.ones(len(rho)), info

@@ -95,6 +95,8 @@ def fit_level(good, wgood, bad, radius, degree, reweights=3, solver=None, bad_le
             a = max(a, bad_level / np.min(values(shape, bad)))
         return LevelSet(a * shape, 2)
     solver = solver or ClarabelSolver()
+    if not (np.isfinite(good).all() and np.isfinite(bad).all()):
+        raise ValueError("fit_level: the good and bad points must be finite")
     ls = LevelSet(np.eye(1), degree)
     F_good, F_bad = ls.features(good) if len(good) else np.zeros((0, 1)), ls.features(bad) if len(bad) else None
     q = (F_good if len(good) else F_bad).shape[1]
@@ -106,7 +108,8 @@ def fit_level(good, wgood, bad, radius, degree, reweights=3, solver=None, bad_le
     for _ in range(reweights):
         prog = MathematicalProgram()
         Qv = prog.NewSymmetricContinuousVariables(q, "Q")
-        prog.AddPositiveSemidefiniteConstraint(Qv - floor)
+        with np.errstate(invalid="ignore"):     # object-array arithmetic reports stale FPU flags
+            prog.AddPositiveSemidefiniteConstraint(Qv - floor)
         m = Qv[iu]
         if F_bad is not None and len(F_bad):
             A = quad_rows(F_bad)

@@ -9,6 +9,7 @@ import numpy as np
 from ..control import GridSolution, lqr
 from ..closedloop.chain import Chain
 from ..funnels.basin import basin_shape, cycle_basin
+from ..funnels.fitted import fitted_basin
 from ..funnels.poincare import post_impact_set
 from ..funnels.options import VerifierOptions
 from ..funnels.return_map import cycle_funnel
@@ -67,6 +68,18 @@ def section_goal(sys: System, gait: GaitOptions | None = None, verifier_options:
                        base.cycle)
 
 
+def fitted_goal(sys: System, gait: GaitOptions | None = None, verifier_options: VerifierOptions | None = None,
+                seed: int = 0, verifier: str | None = None) -> CycleGoal:
+    """The time-indexed goal (:func:`goal_cycle`) with its basin fitted per block of the gait's
+    rows to the gait controller's rollouts (:func:`lqrtree.funnels.fitted.fitted_basin`): the
+    set branches end in and the tree claims near the gait, far thicker than the basin's
+    region-scaled ball."""
+    base = goal_cycle(sys, gait, verifier_options, seed, verifier)
+    form, rho, finfo = fitted_basin(sys, base, np.random.default_rng([seed, 23]))
+    info = dict(base.info, funnels="fitted", fitted_basin=finfo)
+    return CycleGoal(base.funnel, rho, base.core, info, cycle=base.cycle, form=form)
+
+
 def transverse_goal(sys: System, gait: GaitOptions | None = None, seed: int = 0) -> TransverseGoal:
     """The phase-indexed goal (:mod:`lqrtree.funnels.transverse`): the gait, its transverse law and
     certified funnel (the core, where success is judged), the transverse basin certified by
@@ -88,8 +101,8 @@ def transverse_goal(sys: System, gait: GaitOptions | None = None, seed: int = 0)
 def make_goal(sys: System, verifier: str, options: VerifierOptions, goal_funnel: str,
               rng: np.random.Generator) -> Goal:
     """The goal a build of ``sys`` grows from: a fixed point's, or (limit cycles) the gait's, by
-    its clock (``goal_funnel="time"``), certified on its post-impact section (``"sections"``) or by
-    phase (``"transverse"``)."""
+    its clock (``goal_funnel="time"``; ``"fitted"``: its basin fitted to rollouts), certified on
+    its post-impact section (``"sections"``) or by phase (``"transverse"``)."""
     if sys.x_goal is not None:
         return fixed_point_goal(sys, verifier, options, rng)
     seed = int(rng.integers(2**31))
@@ -97,4 +110,6 @@ def make_goal(sys: System, verifier: str, options: VerifierOptions, goal_funnel:
         return transverse_goal(sys, seed=seed)
     if goal_funnel == "sections":
         return section_goal(sys, verifier_options=options, seed=seed, verifier=verifier)
+    if goal_funnel == "fitted":
+        return fitted_goal(sys, verifier_options=options, seed=seed, verifier=verifier)
     return goal_cycle(sys, verifier_options=options, seed=seed, verifier=verifier)

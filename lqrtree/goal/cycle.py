@@ -32,13 +32,16 @@ def step_lengths(system, roll, last: int = 5) -> np.ndarray:
 class CycleGoal(Goal):
     """The time-indexed limit cycle: the goal piece ``funnel`` (the gait's grid, the basin's form)
     with the basin's levels ``rho``, and the certified ``core`` = (S on that grid, level); None
-    means the piece's own funnel.  ``cycle``: the gait it was made from (None once loaded)."""
+    means the piece's own funnel.  ``cycle``: the gait it was made from (None once loaded).
+    ``form``: the basin's own form on each row where it was fitted to rollouts
+    (:func:`lqrtree.funnels.fitted.fitted_basin`; the piece's S stays the branches' final cost)."""
 
     kind = "limit cycle"
 
     def __init__(self, funnel: GridSolution, rho: np.ndarray, core: tuple[np.ndarray, float] | None,
-                 info: dict | None = None, cycle=None):
+                 info: dict | None = None, cycle=None, form: np.ndarray | None = None):
         self.funnel = funnel
+        self.form = form
         self.rho = np.asarray(rho, float)
         self.core = core
         self.info = dict(info or {})
@@ -49,7 +52,7 @@ class CycleGoal(Goal):
         self.period_s = float(self.info.get("period_s", funnel.t[-1] - funnel.t[0]))
 
     def pieces(self) -> list[Piece]:
-        return [Piece(self.funnel, self.rho, 0, next_piece=0, next_index=0, impact=True)]
+        return [Piece(self.funnel, self.rho, 0, next_piece=0, next_index=0, impact=True, form=self.form)]
 
     def settle_s(self, system) -> float:
         return max(system.settle_s, self.periods * self.period_s)
@@ -96,7 +99,8 @@ class CycleGoal(Goal):
         then Newton steps along the nominal's velocity: the funnel is thin enough along the flow
         that a millisecond off reads as outside)."""
         sol = self.funnel
-        core_S, core_c = self.core if (self.core is not None and of == "core") else (sol.S, None)
+        basin_S = sol.S if self.form is None else self.form
+        core_S, core_c = self.core if (self.core is not None and of == "core") else (basin_S, None)
         G = len(sol.t)
         h = sol.t[1] - sol.t[0]
         T = sol.t[-1] - sol.t[0]

@@ -27,10 +27,13 @@ class _Choice(str, Enum):
 
 
 class GoalFunnel(_Choice):
-    """How a walker's goal funnel is indexed: by the cycle's clock or by phase (docs/transverse.md)."""
+    """A walker's goal funnel: indexed by the cycle's clock (``time``; ``fitted``: the same with its
+    basin fitted per block to the gait's rollouts), certified on its post-impact section
+    (``sections``), or indexed by phase (``transverse``, docs/transverse.md)."""
 
     TIME = "time"
     SECTIONS = "sections"
+    FITTED = "fitted"
     TRANSVERSE = "transverse"
 
 
