@@ -121,6 +121,58 @@ def test_early_verdicts_by_the_goals_basin_are_the_full_tests(walker, branch):
     np.testing.assert_array_equal(passes(sub, X, rows), full)
 
 
+def _slice(sol, lo, hi):
+    from dataclasses import replace
+    return replace(sol, **{k: getattr(sol, k)[lo:hi] for k in ("t", "x0", "u0", "xd0", "S", "Sdot", "K")})
+
+
+def test_verdicts_at_the_hand_over_to_a_certified_parent_are_the_full_tests(walker, branch):
+    """The branch split in two along its last piece: node 1 (the last piece's second half, its
+    certified fitted funnel) and node 2 (the rest, ending on node 1's first row, the same
+    nominal state): node 2's test loops judged where they stand at the hand-over to node 1
+    agree with the success test, and that early verdict is reached."""
+    tree, _, _, ext = branch
+    sols, forms, rhos = list(ext.sols), list(ext.forms), list(ext.rhos)
+    k = len(sols[-1].t) // 2
+    assert rhos[-1][k:].min() > 0                 # node 1 is certified all along
+    t = tree.copy()
+    t.commit = True
+    fl0 = t.flat()
+    t.add_node([_slice(sols[-1], k, None)], [rhos[-1][k:]], ext.parent_row, forms=[forms[-1][k:]])
+    node1_row = len(fl0.t)
+    sub, t_row = t.down_from(node1_row)
+    first = len(sub.pieces)
+    head = sols[:-1] + [_slice(sols[-1], 0, k + 1)]
+    sub.add_node(head, [np.ones(len(s.t)) for s in head], t_row, impacts=[True] * (len(head) - 1),
+                 forms=forms[:-1] + [forms[-1][:k + 1]])
+    fl = sub.flat()
+    rng = np.random.default_rng(7)
+    lo = int(fl.offsets[first])
+    rows = rng.integers(lo, len(fl.t), size=120)
+    Y = np.concatenate([ellipsoid_samples(fl.S[r], 1.0, 1, rng) for r in rows])
+    X = fl.x0[rows] + Y * rng.uniform(0.5, 6.0, 120)[:, None]
+    full = succeeds(sub, X, rows, refine=True)
+    import lqrtree.funnels.fitted as fitted
+    seen = {}
+    real = fitted._in_parent_at_hand_over
+
+    def spy(*args):
+        out = real(*args)
+        seen["early"] = int(out.sum())
+        return out
+
+    fitted._in_parent_at_hand_over = spy
+    try:
+        early = passes(sub, X, rows, branch_from=first)
+    finally:
+        fitted._in_parent_at_hand_over = real
+    print(f"success {full.mean():.2f}; judged at the hand-over {seen.get('early')}")
+    assert 0.1 < full.mean() < 0.95
+    assert seen.get("early", 0) >= 10             # the hand-over's verdict is reached
+    assert not (full & ~early).any()              # a loop that succeeds is never judged a failure
+    assert (early & ~full).sum() <= 2             # the parent's (sampled) certificate: at most 2 of 120
+
+
 def test_the_certificates_draw_reaches_the_ends_of_a_long_ellipsoid():
     from lqrtree.funnels.fitted import in_ellipsoid
     Q = np.diag([1 / 0.01 ** 2, 1.0, 1 / 0.01 ** 2, 1 / 0.01 ** 2])   # one axis 100 times the others
@@ -153,7 +205,7 @@ def test_a_block_whose_states_all_fail_has_no_funnel(walker, branch, monkeypatch
     import lqrtree.funnels.fitted as fitted
     calls = []
 
-    def nominal_only(sub, X, rows):               # only the nominal walks
+    def nominal_only(sub, X, rows, **_):          # only the nominal walks
         calls.append(len(X))
         return np.arange(len(X)) == 0 if len(calls) == 1 else np.zeros(len(X), bool)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..closedloop.chain import Chain, Piece
+from ..closedloop.simulation import simulate
 from ..closedloop.tracking import Tracker
 from .geometry import boundary_points, ellipsoid_samples, region_scale
 from .levelset import fit_level
@@ -32,6 +33,8 @@ from .rollout import succeeds
 
 #: the periods past a row's time to go after which a loop in a set the goal promises is judged by it
 BASIN_AFTER_PERIODS = 3.0
+#: how long past the latest nominal hand-over a branch's test loops are looked at on the chain below
+HANDOVER_SLACK_S = 0.05
 
 
 @dataclass
@@ -82,13 +85,21 @@ def _ball(rng, k: int, n: int, r_min: float, r_max: float) -> np.ndarray:
     return r[:, None] * d
 
 
-def passes(sub, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+def passes(sub, X: np.ndarray, rows: np.ndarray, branch_from: int | None = None) -> np.ndarray:
     """:func:`lqrtree.funnels.rollout.succeeds` for states X on their rows of ``sub`` (entered as
-    the policy enters them), decided early where it can be: a loop that, ``BASIN_AFTER_PERIODS``
-    periods after its row's time to go, stands without a fall in a set whose certificate
-    promises the success test (:meth:`lqrtree.goal.CycleGoal.promises`: the clock goal's basin,
-    the section goal's E_0 preimage) passes by that certificate; the others are run on to the
-    success test's horizon (a fall fails at once)."""
+    the policy enters them), decided early where a certificate allows it:
+
+    1. with ``branch_from`` (the first piece of the branch under test; the pieces before it are
+       certified), a loop that stands, at its own hand-over to the branch's parent (its clock
+       restarted at each strike, as the tracker's), inside the parent's certified slice at its
+       clock (the goal's piece: a set the goal promises) passes by that certificate;
+    2. a loop that, ``BASIN_AFTER_PERIODS`` periods after its row's time to go, stands in a set
+       whose certificate promises the success test (:meth:`lqrtree.goal.CycleGoal.promises`: the
+       clock goal's basin, the section goal's E_0 preimage) passes by it;
+    3. the others are run on to the success test's horizon (a fall fails at once).
+
+    Each stage continues the loops of the one before (one tracker), so an early verdict costs
+    only the time it saves."""
     sys, goal = sub.system, sub.goal
     if not hasattr(goal, "promises") or not len(X):
         return succeeds(sub, X, rows, refine=True)
@@ -96,15 +107,79 @@ def passes(sub, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
     T1 = float(np.max(fl.tgo[rows])) + BASIN_AFTER_PERIODS * goal.period_s
     if T1 >= sub.horizon():
         return succeeds(sub, X, rows, refine=True)
-    roll = Tracker(sub).run(X, rows, T1, refine=True)
+    ok = np.zeros(len(X), bool)
+    live = np.arange(len(X))
+    tr = Tracker(sub)
+    t = 0.0
+    if branch_from is not None and branch_from < len(sub.pieces):
+        last = sub.pieces[-1]
+        h = int(fl.offsets[last.next_piece]) + last.next_index
+        T_h = min(float(np.max(fl.tgo[rows]) - fl.tgo[h]) + HANDOVER_SLACK_S, T1)
+        tau0 = tr.entry_clock(np.atleast_2d(X), rows)
+        roll = tr.run(X, rows, T_h, refine=True)
+        xe, t = roll.x[:, -1], T_h
+        alive = ~roll.fallen & np.all(np.isfinite(xe), axis=1)
+        early = alive & _in_parent_at_hand_over(sub, tr, roll, rows, tau0, branch_from, h)
+        ok[early] = True
+        go = alive & ~early
+        tr.select(go)
+        live, x_now = live[go], xe[go]
+        if not len(live):
+            return ok | ~sys.admissible(X)
+        roll = simulate(sys, tr, x_now, T1 - t, sys.control_dt, t0=t)
+    else:
+        roll = tr.run(X, rows, T1, refine=True)
     xe = roll.x[:, -1]
     alive = ~roll.fallen & np.all(np.isfinite(xe), axis=1)
-    ok = np.zeros(len(X), bool)
-    ok[alive] = goal.promises(sys, xe[alive])
-    rest = alive & ~ok
-    if rest.any():
+    good = np.zeros(len(live), bool)
+    good[alive] = goal.promises(sys, xe[alive])
+    ok[live[good]] = True
+    rest = live[alive & ~good]
+    if len(rest):
         ok[rest] = succeeds(sub, X[rest], rows[rest], refine=True)
     return ok | ~sys.admissible(X)
+
+
+def _in_parent_at_hand_over(sub, tr, roll, rows, tau0, branch_from: int, h: int) -> np.ndarray:
+    """Per loop of ``roll`` (started on ``rows`` of ``sub`` at clocks ``tau0``), whether at its
+    hand-over to flat row ``h`` (the branch's parent) it lies in the parent's certified slice.
+    The branch's pieces from the entry piece e to the last L strike L - e times; the clock
+    restarts at each (resync), so the hand-over comes at the last expected strike plus L's
+    length, or (e = L) at L's end less the entry clock.  A loop that struck otherwise, or hands
+    over after the rollout's end, is not judged here."""
+    fl, sys = sub.flat(), sub.system
+    L = len(sub.pieces) - 1
+    e = fl.piece[rows]
+    need = L - e
+    dt = float(roll.t[1] - roll.t[0])
+    t_h = np.full(len(rows), np.inf)
+    for i in range(len(rows)):
+        times = roll.impact_times[i]
+        if len(times) < need[i] or (need[i] == 0 and len(times)):
+            continue
+        t_h[i] = (tr.tf[L] - tau0[i]) if need[i] == 0 else times[need[i] - 1] + tr.tf[L] - tr.t0[L]
+        later = [s_ for s_ in times[need[i]:] if s_ < t_h[i]]
+        if later:
+            t_h[i] = np.inf                       # a strike before the hand-over that no piece expects
+    k = np.round(t_h / dt)
+    ok = np.isfinite(t_h) & (k < len(roll.t))
+    out = np.zeros(len(rows), bool)
+    idx = np.nonzero(ok)[0]
+    if not len(idx):
+        return out
+    X = roll.x[idx, k[idx].astype(int)]
+    p = fl.piece[h]
+    if sub.pieces[p].node == 0:
+        out[idx] = sub.goal.promises(sys, X)
+        return out
+    tau = fl.t[h] + (k[idx] * dt - t_h[idx])
+    pp = np.full(len(idx), p)
+    i0, i1, a, x0 = tr.nominal(tau, pp)
+    r = np.where(a < 0.5, i0, i1)
+    d = sys.wrap(X - x0)
+    v = np.einsum("bi,bij,bj->b", d, fl.S[r], d)
+    out[idx] = (fl.rho[r] > 0) & (v <= fl.rho[r])
+    return out
 
 
 def in_ellipsoid(Q: np.ndarray, rng, n_boundary: int, n_interior: int) -> np.ndarray:
@@ -117,12 +192,14 @@ def in_ellipsoid(Q: np.ndarray, rng, n_boundary: int, n_interior: int) -> np.nda
 
 
 def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarray],
-               rng: np.random.Generator, opt: FittedOptions, judge=passes, first_alone: bool = True):
+               rng: np.random.Generator, opt: FittedOptions, judge=None, first_alone: bool = True):
     """The engine of the fitted funnels: on each block of flat rows of ``sub`` (inside its
     ``pieces``) an ellipsoid in region units, trained, fitted, tested and certified by ``judge``
     (module docstring).  ``base``: each piece's form where no block is certified.  Returns (forms
     per piece, certified per block, info); with ``first_alone`` the first block is certified
-    before the others, which are not tried when it fails."""
+    before the others, which are not tried when it fails.  ``judge(sub, X, rows)``: whether each
+    state passes (default :func:`passes`)."""
+    judge = judge or passes
     sys = sub.system
     fl = sub.flat()
     D = region_scale(sys)
@@ -236,7 +313,8 @@ def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
         return None, info
     pieces = range(first_piece, len(sub.pieces))
     blocks = _blocks(fl, pieces, opt.blocks)
-    forms, certified, finfo = fit_blocks(sub, pieces, blocks, [s.sol.S for s in sub.pieces[first_piece:]], rng, opt)
+    forms, certified, finfo = fit_blocks(sub, pieces, blocks, [s.sol.S for s in sub.pieces[first_piece:]], rng, opt,
+                                         judge=lambda c, X, r: passes(c, X, r, branch_from=first_piece))
     info.update(finfo)
     if not certified[0]:
         return None, info
