@@ -73,7 +73,7 @@ def main():
         dt = time.perf_counter() - t0
         ratio = float(np.mean(vols) / np.mean(own))
         print(f"  {name}: x1e4 {np.round(np.array(vols) * 1e4, 2).tolist()}, mean {np.mean(vols) * 1e4:.1f} "
-              f"({ratio:.0f}x the tree's own), blocks certified {cert}, {dt:.1f} s")
+              f"({ratio:.2f}x the tree's own), blocks certified {cert}, {dt:.1f} s")
         out["variants"][name] = {"volume": vols, "certified": cert, "seconds": dt, "ratio_to_own": ratio}
     write_json(a.json, {**out, "commit": git_rev(), "machine": machine()})
 

@@ -14,7 +14,7 @@ from lqrtree.trajopt import CollocationOptions
 
 @pytest.mark.parametrize("make, words", [
     (lambda: WalkerOptions(goal_end="phaze"), "unknown goal_end 'phaze' (choose from point, phase)"),
-    (lambda: WalkerOptions(goal_funnel="clock"), "unknown goal_funnel 'clock' (choose from time, sections, transverse)"),
+    (lambda: WalkerOptions(goal_funnel="clock"), "unknown goal_funnel 'clock' (choose from time, sections, fitted, transverse)"),
     (lambda: WalkerOptions(rollouts="parents"), "unknown walker rollouts 'parents'"),
     (lambda: WalkerOptions(max_strikes=3), "max_strikes must be 1 or 2"),
     (lambda: BuildOptions(verifier="lyapunov"), "unknown verifier 'lyapunov'"),
