@@ -5,9 +5,17 @@ BIN := $(VENV)/bin
 OUT ?= out
 # the main job is the walker's tree; its build does not converge within 10 minutes on a 2-core
 # machine, so the demo caps it there (the tree so far is saved; report.json says converged: false)
-# and runs two worker processes (the machine has two cores)
+# and runs two worker processes (the machine has two cores).  Its funnels are fitted to the
+# controllers' rollouts and certified by them (--verifier simulation --goal-funnel fitted
+# --branch-funnel fitted): at the same success they hold five times the paper's S-shaped funnels'
+# share of the region (docs/walker.md, "The demo's funnels"); `make demo BUILD_ARGS="--time-limit
+# 600 --workers 2"` builds the paper's
 SYSTEM ?= compass-gait
+ifeq ($(SYSTEM),compass-gait)
+BUILD_ARGS ?= --time-limit 600 --workers 2 --verifier simulation --goal-funnel fitted --branch-funnel fitted
+else
 BUILD_ARGS ?= --time-limit 600 --workers 2
+endif
 
 .PHONY: setup demo test test-slow clean
 
