@@ -4,7 +4,7 @@ trajectory into the gait exists and its TVLQR, run on the true dynamics, reaches
     .venv/bin/python benchmarks/ceiling.py [--samples 120] [--seed 0] [--time-limit 60]
         [--tree DIR] [--workers 2] [--json benchmarks/results/ceiling.json]
         [--anchors 0,-0.15,0.15] [--max-strikes 3] [--restarts 3] [--solve-timeout 20]
-        [--only-failed benchmarks/results/ceiling.json]
+        [--only-failed benchmarks/results/ceiling.json] [--foot-rule]
 
 The states are those of `lqrtree evaluate DIR --samples N --seed S` (the same region draw).  From
 each, hybrid collocation (`lqrtree.trajopt.collocate`, the walker's collocation defaults and one
@@ -14,7 +14,7 @@ that lead (at most two), the gait's own motion offset by the state's deviation a
 guess, for every lead in --leads within --time-limit seconds per state.  A stronger search counts the
 leads from further phases too (--anchors: the nearest phase shifted by these seconds, each with
 its own guess), lets a trajectory pass more strikes (--max-strikes) and retries more
-(--restarts); --only-failed searches again only from the states an earlier run did not recover.  Every trajectory found is
+(--restarts), keeps the swing foot above the ground in front at the knots (--foot-rule); --only-failed searches again only from the states an earlier run did not recover.  Every trajectory found is
 then stabilised by TVLQR (final cost: the gait's funnel form at the target, as the planner's
 branches) and run from its state on the true dynamics under the tree policy, the branch tracked
 to its end and the gait's controller after it; the state counts when one of its trajectories
@@ -66,6 +66,26 @@ def forward_strikes(prog, z, lay, clearance: float = 0.05):
         prog.AddLinearConstraint(np.array([[1.0, -1.0]]), [-np.inf], [-clearance], z[xi[-1][:2]])
 
 
+def foot_above_ground(prog, z, lay):
+    """At every knot but a segment's first and a strike's, the swing foot not below the ground in front
+    (``CompassGait.fall`` since 90751d2; flat ground): th_st <= |th_sw|, written C^1 as
+    th_sw^2 - max(th_st, 0)^2 >= 0.  Knots only: a crossing between two knots is not seen."""
+    def fun(x):
+        st = x[1] if x[1] > 0 else 0.0 * x[1]
+        return np.array([x[0] * x[0] - st * st])
+    for s, xi in enumerate(lay.x_idx):
+        last = len(xi) - (1 if s < len(lay.x_idx) - 1 else 0)     # a strike's knot is on the guard
+        for k in range(1, last):
+            prog.AddConstraint(fun, [0.0], [np.inf], z[xi[k][:2]])
+
+
+def both(*adders):
+    def add(prog, z, lay):
+        for f in adders:
+            f(prog, z, lay)
+    return add
+
+
 def anchor_rows(goal: Tree, links, j: int, offsets) -> list[int]:
     """The gait's rows ``offsets`` seconds after row j (before, for negative ones), around the
     cycle: the phases a search starts its guess from besides the nearest one."""
@@ -81,7 +101,7 @@ def anchor_rows(goal: Tree, links, j: int, offsets) -> list[int]:
 
 def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: int = 1,
          backward: bool = False, anchors=(0.0,), max_strikes: int = 2,
-         solve_timeout: float | None = None) -> list[dict]:
+         solve_timeout: float | None = None, foot_rule: bool = False) -> list[dict]:
     """Every lead's hybrid collocation from x into the gait (``restarts`` more tries from random
     guesses after a failure; time_limit seconds for all; ``backward``: strikes with the swing leg
     behind allowed), the lead counted from the state's nearest phase shifted by each of
@@ -105,7 +125,8 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
         res = collocate(sys_, x, links.x0[target], impacts=strikes, rng=rng,
                         options=replace(co, timeout_s=min(co.timeout_s, left)),
                         guess=tree_guess(sys_, links, path, x),
-                        extra_constraints=None if backward else forward_strikes)
+                        extra_constraints=both(*(() if backward else (forward_strikes,)),
+                                               *((foot_above_ground,) if foot_rule else ())))
         segs = res.trajectory.segments if res.success else []
         out.append({"lead": lead, "anchor": anchor, "strikes": strikes, "target": int(target),
                     "status": res.status, "solve_s": round(res.wall_time_s, 2),
@@ -136,7 +157,7 @@ def branch_rollouts(goal: Tree, X: np.ndarray, cands: list[tuple[int, dict]]) ->
 
 def ceiling(goal: Tree, X: np.ndarray, leads=LEADS, time_limit: float = 60.0, seed: int = 0,
             workers: int = 1, restarts: int = 1, backward: bool = False, anchors=(0.0,),
-            max_strikes: int = 2, solve_timeout: float | None = None) -> dict:
+            max_strikes: int = 2, solve_timeout: float | None = None, foot_rule: bool = False) -> dict:
     """Per state: whether a trajectory was found, whether one's rollout succeeded, and the lead and
     strikes of the shortest such one (feasible: *_lead / *_strikes; successful: ok_*)."""
     from lqrtree.parallel import make_executor
@@ -144,7 +165,7 @@ def ceiling(goal: Tree, X: np.ndarray, leads=LEADS, time_limit: float = 60.0, se
     pool = make_executor(workers)
     try:
         tries = pool.map(plan, [(goal, x, leads, time_limit, [seed, i], restarts, backward,
-                                  anchors, max_strikes, solve_timeout)
+                                  anchors, max_strikes, solve_timeout, foot_rule)
                                  for i, x in enumerate(X)])
     finally:
         pool.close()
@@ -188,6 +209,8 @@ def main() -> None:
     ap.add_argument("--only-failed", metavar="JSON",
                     help="a previous run's figures on the same states: search again only from the "
                          "states it did not recover, and count its recovered ones in")
+    ap.add_argument("--foot-rule", action="store_true",
+                    help="collocation keeps the swing foot above the ground in front at its knots")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", metavar="FILE", help="write the figures (e.g. benchmarks/results/ceiling.json)")
     a = ap.parse_args()
@@ -220,7 +243,7 @@ def main() -> None:
         todo = np.array([i for i, r in enumerate(rows) if r is None], dtype=int)
         print(f"searching again from the {len(todo)} states {a.only_failed} did not recover")
     res = ceiling(goal, X[todo], leads, a.time_limit, a.seed, a.workers, a.restarts,
-                  a.backward_strikes, anchors, a.max_strikes, a.solve_timeout)
+                  a.backward_strikes, anchors, a.max_strikes, a.solve_timeout, a.foot_rule)
     for i, r in zip(todo, res["states"]):
         rows[i] = r
     t = time.perf_counter()
@@ -235,7 +258,7 @@ def main() -> None:
         "time_limit_s": a.time_limit, "restarts": a.restarts, "anchors_s": list(anchors),
         "max_strikes": a.max_strikes, "solve_timeout_s": a.solve_timeout,
         "only_failed": a.only_failed, "searched": len(todo),
-        "backward_strikes": a.backward_strikes, "workers": a.workers, "tree": a.tree,
+        "backward_strikes": a.backward_strikes, "foot_rule": a.foot_rule, "workers": a.workers, "tree": a.tree,
         "feasible_fraction": feas.mean(), "ceiling_fraction": succ.mean(),
         "root_only_success_fraction": root.mean(),
         "tree_success_fraction": ok_tree.mean() if tree else None,
