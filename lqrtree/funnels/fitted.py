@@ -44,7 +44,9 @@ class FittedOptions:
     #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
     blocks: int = 4
     #: blocks of the gait's rows for its fitted basin (:func:`fitted_basin`), and their reach
-    goal_blocks: int = 32
+    #: (64: 0.041 of 1000 region states in the basin against 0.032 with 32, 0.039 with 96 and
+    #: 0.042 with 128 for 1.8 times 64's time; docs/walker.md)
+    goal_blocks: int = 64
     goal_radius: float = 2.5
     #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
     train: int = 144
