@@ -18,11 +18,6 @@ from lqrtree.evaluation import region_states, rollouts, success
 from lqrtree.tree import load
 
 
-def foot_below_in_front(x: np.ndarray, slope: float = 0.0) -> np.ndarray:
-    """[..., 4] walker states ([th_sw, th_st, ...]): swing leg in front and past the guard."""
-    return (x[..., 0] < x[..., 1]) & (2.0 * slope - x[..., 0] - x[..., 1] < 0)
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("tree")
@@ -43,9 +38,8 @@ def main():
         lost, won = np.nonzero(other & ~ok)[0], np.nonzero(ok & ~other)[0]
         print(f"counted by {a.compare} only: {lost.tolist()}; by this run only: {won.tolist()}")
         if tree.system.hybrid:
-            slope = float(getattr(tree.system, "slope", 0.0))
             xs = np.concatenate([r.x for r in roll])
-            hit = foot_below_in_front(xs[won], slope).any(axis=1)
+            hit = (~tree.system.admissible(xs[won])).any(axis=1)      # the swing foot below the ground in front
             print(f"of the {len(won)} this run counts alone, {int(hit.sum())} put the swing foot "
                   "below the ground in front on the way")
 
