@@ -92,7 +92,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, metavar="DIR", help="output directory")
     b.add_argument("--seed", type=_int("--seed"), default=0, help="random seed (default 0)")
     b.add_argument("--verifier", choices=list(VERIFIERS), default=None,
-                   help="funnel verifier (default: the system's documented default)")
+                   help="funnel verifier (default: the system's documented default; the walker's: simulation)")
+    b.add_argument("--funnels", choices=["fitted", "riccati"], default=None,
+                   help="funnel shapes: fitted to the controllers' rollouts (walkers, simulation verifier; the "
+                        "walker's default) or the TVLQR's S scaled by the verifier's level (the paper's; the "
+                        "default elsewhere and with --verifier sampling or sos); docs/walker.md")
     b.add_argument("--max-iter", type=_positive_int("--max-iter"), default=500,
                    help="stop after this many consecutive covered-or-failed samples (default 500)")
     b.add_argument("--workers", type=_positive_int("--workers"), default=1,
@@ -106,25 +110,6 @@ def _parser() -> argparse.ArgumentParser:
                    help="continue the build checkpointed in DIR (same seed, options and workers)")
     b.add_argument("--time-limit", type=_positive_float("--time-limit"), default=None, metavar="S",
                    help="stop after S seconds of wall time even if not converged (default: none)")
-    b.add_argument("--goal-funnel", choices=["time", "fitted", "sections", "transverse"], default=None,
-                   help="walkers: the goal's funnel indexed by the cycle's clock (default), the same with "
-                        "its basin fitted to the gait's rollouts, certified on its post-impact section "
-                        "(docs/walker.md), or indexed by phase in transverse coordinates (docs/transverse.md)")
-    b.add_argument("--goal-end", choices=["point", "phase"], default=None,
-                   help="walkers: a branch onto the gait ends at its point a lead ahead, or anywhere "
-                        "near it (free phase; docs/walker.md)")
-    b.add_argument("--max-strikes", type=_positive_int("--max-strikes"), default=None, metavar="N",
-                   help="walkers: heel strikes a branch may plan through (1 or 2)")
-    b.add_argument("--walker-rollouts", choices=["parent", "goal"], default=None,
-                   help="walkers, --verifier simulation: branch rollouts must reach the parent's "
-                        "funnel slice, or walk into the gait (docs/walker.md)")
-    b.add_argument("--branch-funnel", choices=["riccati", "fitted"], default=None,
-                   help="walkers: a branch's funnel shaped by the TVLQR's S (the paper's, default) or "
-                        "fitted to its rollouts and certified by rollouts into the goal (needs "
-                        "--verifier simulation; docs/walker.md)")
-    b.add_argument("--skip-recovered", action="store_true",
-                   help="also skip samples in no funnel that the tree's policy recovers by entry by "
-                        "simulation (they count as covered; docs/walker.md)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     e = sub.add_parser("evaluate", help="run the policy from random states of the evaluation region")
@@ -214,14 +199,6 @@ def _checkpoint_interval() -> float:
     return v
 
 
-def _flag_words(message: str) -> str:
-    """An option's error in the command line's words (``goal_end`` -> ``--goal-end``)."""
-    for name in ("goal_funnel", "goal_end", "max_strikes", "walker rollouts", "walker_rollouts",
-                 "branch funnel", "branch_funnel"):
-        message = message.replace(name, "--" + name.replace("_", "-").replace(" ", "-"))
-    return message
-
-
 def cmd_build(a) -> int:
     from .checkpoint import CheckpointError, read_checkpoint, write_checkpoint
     from .planner import build, build_options
@@ -238,12 +215,10 @@ def cmd_build(a) -> int:
     except OSError as exc:
         raise UserError(f"cannot create --out directory {out!r}: {exc.strerror}") from None
     try:
-        opts = build_options(sys_, verifier=a.verifier, seed=a.seed, max_iter=a.max_iter, workers=a.workers,
-                             time_limit_s=a.time_limit, goal_funnel=a.goal_funnel, goal_end=a.goal_end,
-                             max_strikes=a.max_strikes, walker_rollouts=a.walker_rollouts,
-                             branch_funnel=a.branch_funnel, skip_recovered=a.skip_recovered or None)
+        opts = build_options(sys_, verifier=a.verifier, funnels=a.funnels, seed=a.seed, max_iter=a.max_iter,
+                             workers=a.workers, time_limit_s=a.time_limit)
     except ValueError as exc:
-        raise UserError(_flag_words(str(exc))) from None
+        raise UserError(str(exc).replace("funnels '", "--funnels '")) from None
     every_s = _checkpoint_interval()
     executor = a.executor or ("ray" if os.environ.get("LQRTREE_RAY") == "1" else "processes")
     if a.address and executor != "ray":

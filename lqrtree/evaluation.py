@@ -73,7 +73,7 @@ def funnel_states(tree: Tree, rng: np.random.Generator, k: int) -> np.ndarray:
         if tries > 1000 * k:
             raise ValueError("the tree claims almost none of its funnels' states")
         for r in rows[rng.integers(len(rows), size=k - len(out))]:
-            x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+            x = fl.x0[r] + ellipsoid_samples(fl.form[r], fl.rho[r], 1, rng)[0]
             if tree.contains(x):
                 out.append(x)
     return np.array(out)

@@ -17,8 +17,7 @@ import numpy as np
 
 from . import treefile
 from .closedloop.chain import Chain, Piece
-from .funnels.transverse import basin_from_arrays
-from .goal import CycleGoal, FixedPointGoal, Goal, SectionGoal, TransverseGoal
+from .goal import CycleGoal, FixedPointGoal, Goal
 from .systems import System, get_system
 from .treefile import TreeFileError
 
@@ -76,8 +75,6 @@ class Tree(Chain):
         x = np.asarray(x, float)
         if not self.system.admissible(x):
             return False
-        if self.goal is not None and self.goal.claims(self.system, x)[0]:
-            return True
         if self.by_cost and not self.system.sample_region.contains(self.system.wrap(x)):
             return False
         return len(self.containing(x)) > 0
@@ -144,7 +141,7 @@ def load(path: str | os.PathLike) -> Tree:
     except ValueError as exc:            # TreeFileError included: name the file
         raise TreeFileError(f"{path}: {exc}") from None
     flags = {_BY_COST[0]: meta.get(_BY_COST[0]) == _BY_COST[1], _COMMIT[0]: meta.get(_COMMIT[0]) == _COMMIT[1]}
-    drop = ("format", "format_version", "goal", "goal_core_level", "goal_transverse", *flags)
+    drop = ("format", "format_version", "goal", "goal_core_level", *flags)
     tree = Tree(system, pieces, {k: v for k, v in meta.items() if k not in drop}, goal)
     tree.by_cost, tree.commit = flags[_BY_COST[0]], flags[_COMMIT[0]]
     if not tree.horizon() <= treefile.MAX_SECONDS:     # tgo along the links, the goal's settling
@@ -155,19 +152,15 @@ def load(path: str | os.PathLike) -> Tree:
 
 def _goal(data: dict, meta: dict, pieces: list[Piece], system: System) -> Goal:
     """The goal the file's first piece stands for, with what the file stores beside it (its
-    arrays checked as the pieces' are: the core's form definite, the transverse frame sound)."""
+    arrays checked as the pieces' are: the core's form definite)."""
     info = meta.get("goal", {})
     first = pieces[0]
     if first.stationary:
         return FixedPointGoal.of_piece(first, info)
     G = len(first.sol.t)
-    if "tv_t" in data:
-        arrays = treefile.transverse_arrays(data, system.n, system.m, G)
-        return TransverseGoal(first.sol, first.rho, basin_from_arrays(arrays, meta.get("goal_transverse", {})), info)
-    if "sec_Q" in data:             # shapes and definiteness are the goal's to check
-        arrays = {k: treefile.floats(data, k, shape) for k, shape in
-                  (("sec_shape", (2,)), ("sec_D", (None,)), ("sec_W", (None, None)), ("sec_Q", (None, None)))}
-        return SectionGoal.from_arrays(system, first.sol, first.rho, arrays, info)
+    if "tv_t" in data or "sec_Q" in data:
+        raise TreeFileError("its goal is a phase-indexed or section goal, retired at lqrtree fbf3f5f "
+                            "(docs/experiments/retired.md); rebuild the tree")
     core = None
     if "goal_core_S" in data:
         if "goal_core_level" not in meta:

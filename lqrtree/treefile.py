@@ -68,10 +68,10 @@ def umask_mode() -> int:
 def write(path: str, pieces: list[Piece], flat, meta: dict, extra: dict) -> None:
     """Write the pieces (their flat rows ``flat``), ``extra`` arrays and ``meta`` to ``path``
     atomically, with the umask's permissions."""
-    arrays = {k: getattr(flat, k) for k in PIECE_FIELDS}
-    arrays["S"] = flat.cost                  # the TVLQR's; the funnels' forms where fitted:
+    arrays = {k: getattr(flat, k) for k in PIECE_FIELDS if k not in ("S", "Sdot")}
+    arrays["S"], arrays["Sdot"] = flat.cost, flat.cost_dot     # the TVLQR's; the forms where fitted:
     if any(p.form is not None for p in pieces):
-        arrays["form"] = flat.S
+        arrays["form"] = flat.form
     arrays["rho"] = flat.rho
     arrays["offsets"] = flat.offsets
     arrays["piece_table"] = np.array(
@@ -180,7 +180,7 @@ def _array(path: str, key: str, fh, size: int) -> np.ndarray:
 def check_meta(meta: dict) -> None:
     """The types of the metadata's entries that loading, the policy and the CLI read (values
     they hand on, such as the system's parameters, are checked where they are used)."""
-    kinds = {"version": str, "system": str, "system_params": dict, "goal": dict, "goal_transverse": dict,
+    kinds = {"version": str, "system": str, "system_params": dict, "goal": dict,
              "build_options": dict, "build_report": dict, "system_description": dict}
     for key, kind in kinds.items():
         if key in meta and not isinstance(meta[key], kind):
@@ -192,9 +192,6 @@ def check_meta(meta: dict) -> None:
         if not _array_like(value):
             raise TreeFileError(f"metadata 'system_params' entry {key!r} must be a number, an array of "
                                 "numbers or a region of them")
-    for key, value in meta.get("goal_transverse", {}).items():
-        if not isinstance(value, dict):
-            raise TreeFileError(f"metadata 'goal_transverse' entry {key!r} must be a mapping")
     if "goal_core_level" in meta:
         number(meta["goal_core_level"], "metadata 'goal_core_level'", positive=True)
     info = meta.get("goal", {})
@@ -205,6 +202,30 @@ def check_meta(meta: dict) -> None:
         p = basin["periods"]
         if type(p) is not int or not 0 <= p <= 10 ** 6:
             raise TreeFileError(f"the goal's basin periods must be a whole number 0..1000000, got {p!r}")
+    check_entry(meta.get("build_options", {}).get("entry", {}))
+
+
+def check_entry(entry) -> None:
+    """The entry settings a build recorded (``build_options.entry``, which the policy uses):
+    whole numbers of candidates and loops per batch, positive check period, slack >= 0, shifts
+    finite numbers [s]."""
+    if not isinstance(entry, dict):
+        raise TreeFileError(f"metadata 'build_options' entry 'entry' must be a mapping, got {type(entry).__name__}")
+    for key in ("candidates", "batch"):
+        v = entry.get(key, 1)
+        if type(v) is not int or not 1 <= v <= 10 ** 7:
+            raise TreeFileError(f"the recorded entry {key} must be a whole number 1..10000000, got {v!r}")
+    number(entry.get("check_s", 1.0), "the recorded entry check_s", positive=True)
+    if number(entry.get("slack_s", 0.0), "the recorded entry slack_s") < 0:
+        raise TreeFileError("the recorded entry slack_s must be >= 0")
+    shifts = entry.get("shifts_s", [])
+    if not isinstance(shifts, list) or len(shifts) > 16:
+        raise TreeFileError(f"the recorded entry shifts_s must be a list of at most 16 numbers, got {shifts!r:.40}")
+    for v in shifts:
+        number(v, "a recorded entry shift")
+    unknown = sorted(set(entry) - {"candidates", "batch", "check_s", "slack_s", "shifts_s"})
+    if unknown:
+        raise TreeFileError(f"the recorded entry has an unknown setting {unknown[0]!r}")
 
 
 def _array_like(v, region: bool = True) -> bool:
@@ -357,25 +378,3 @@ def check_links(table: np.ndarray, lengths: np.ndarray, stationary_goal: bool | 
                             "to a later piece of its own")
     if np.any(stat[branch] != 0):
         raise TreeFileError("piece table: only the goal's piece can be stationary")
-
-
-def transverse_arrays(data: dict, n: int, m: int, rows: int) -> dict:
-    """The phase-indexed goal's arrays (``tv_*``, :func:`lqrtree.funnels.transverse.basin_arrays`)
-    checked for a system of n states and m inputs on the goal piece's ``rows``: shapes, finite
-    values, the frame (its grid in equal steps, scales D >= 1/LIMIT, unit normals z and w with
-    z'w > -0.9 so that its rotation basis stays finite), the forms S and VS definite and the
-    levels >= 0.  Returns them as float64."""
-    G, p = rows, n - 1
-    shapes = {"t": (G,), "x0": (G, n), "xd0": (G, n), "u0": (G, m), "D": (n,), "z": (G, n), "zd": (G, n),
-              "w": (n,), "A": (G, p, p), "B": (G, p, m), "S": (G, p, p), "Sdot": (G, p, p), "K": (G, m, p),
-              "F": (p, p), "VS": (G, p, p), "VSdot": (G, p, p), "core_rho": (G,), "basin_rho": (G,)}
-    a = {f"tv_{k}": floats(data, f"tv_{k}", shp) for k, shp in shapes.items()}
-    check_grid(a["tv_t"], "the goal's transverse frame")
-    unit = lambda v: np.all(np.abs(np.linalg.norm(v, axis=-1) - 1) <= 1e-6)
-    if not (np.all(a["tv_D"] >= 1 / LIMIT) and unit(a["tv_z"]) and unit(a["tv_w"]) and np.all(a["tv_z"] @ a["tv_w"] > -0.9)):
-        raise TreeFileError("the goal's transverse frame is malformed (scales, normals)")
-    check_forms(a["tv_S"], "array 'tv_S'")
-    check_forms(a["tv_VS"], "array 'tv_VS'")
-    if np.any(a["tv_core_rho"] < 0) or np.any(a["tv_basin_rho"] < 0):
-        raise TreeFileError("the goal's transverse levels must be >= 0")
-    return a

@@ -9,7 +9,7 @@ from lqrtree.planner import build_options
 
 
 #: the modules that share the walker's goal (a session fixture)
-_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees", "test_sections",
+_WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees",
                    "test_fitted_funnels"}
 
 

@@ -118,7 +118,7 @@ def test_evaluate_inside_draws_every_state_in_a_funnel(small_pendulum_tree, monk
     X = np.concatenate(seen)
     fl = tree.flat()
     dx = tree.system.wrap(X[:, None, :] - fl.x0[None])
-    V = np.einsum("bki,kij,bkj->bk", dx, fl.S, dx)
+    V = np.einsum("bki,kij,bkj->bk", dx, fl.form, dx)
     held = V <= fl.rho[None]
     assert len(X) == 40 and held.any(axis=1).all()
     goal_rows = fl.piece == 0
@@ -228,7 +228,7 @@ def test_checkpoints_load_and_match_their_reports(tmp_path):
         nodes.append(r["nodes"])
     assert nodes[0] == 1 and nodes == sorted(nodes) and nodes[-1] == rep.nodes == tree.n_nodes >= 2
     last = load(seen[-1][0]).flat()
-    for k in ("x0", "S", "K", "rho", "tgo"):
+    for k in ("x0", "form", "cost", "K", "rho", "tgo"):
         np.testing.assert_array_equal(getattr(last, k), getattr(tree.flat(), k))
 
 

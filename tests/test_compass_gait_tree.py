@@ -110,7 +110,7 @@ def test_tree_file_keeps_the_goals_core(walker, goal, tmp_path):
 @pytest.fixture(scope="module")
 def small_tree(walker, goal):
     from lqrtree.planner import build
-    opts = build_options(walker, max_iter=12, max_samples=30, seed=1)
+    opts = build_options(walker, verifier="sampling", max_iter=12, max_samples=30, seed=1)
     tree, rep = build(walker, opts, goal=goal)
     return tree, rep
 
@@ -147,7 +147,7 @@ def test_a_foot_below_the_ground_is_in_no_funnel(small_tree, walker):
     pre = [i for i, p in enumerate(tree.pieces) if p.impact and p.node != 0]
     assert pre
     X = np.concatenate([fl.x0[fl.offsets[i + 1] - 2]
-                        + ellipsoid_samples(fl.S[fl.offsets[i + 1] - 2],
+                        + ellipsoid_samples(fl.form[fl.offsets[i + 1] - 2],
                                             fl.rho[fl.offsets[i + 1] - 2], 200, rng) for i in pre])
     beyond = ~walker.admissible(X)
     assert beyond.sum() >= 20          # near the strike, a good share of each ellipsoid is past it
@@ -285,31 +285,6 @@ def test_impact_check_rejects_a_funnel_too_large_for_the_strike(small_tree, walk
     assert not impact_window_ok(walker, A.sol, 3.0 * A.rho, B.sol, B.rho, vo, np.random.default_rng(0))
 
 
-@pytest.fixture(scope="module")
-def phase_branch(walker, goal):
-    """One branch planned onto the gait at a free phase through up to two strikes, its funnel
-    certified by rollouts to the goal (lqrtree.funnels.rollout)."""
-    from lqrtree import planner
-    tree = Tree(walker, goal=goal)
-    snap = planner.snapshot(tree, with_tree=True)
-    opts = build_options(walker, verifier="simulation", walker_rollouts="goal", goal_end="phase",
-                         max_strikes=2, leads_s=(0.3, 0.6, 0.9))
-    x_s = goal.funnel.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
-    ext = planner.extend(walker, snap, x_s, [0, 1], opts)
-    return tree, x_s, ext
-
-
-def test_a_branch_ends_anywhere_near_the_gait_on_one_of_its_rows(walker, phase_branch):
-    tree, x_s, ext = phase_branch
-    assert ext.success, ext.reason
-    fl = tree.flat()
-    assert tree.pieces[fl.piece[ext.parent_row]].node == 0
-    np.testing.assert_allclose(ext.sols[0].x0[0], x_s, atol=1e-6)
-    np.testing.assert_allclose(ext.sols[-1].x0[-1], fl.x0[ext.parent_row], atol=1e-5)
-    # its funnel is one level along the whole branch, as the rollouts certified it
-    assert len({float(r.max()) for r in ext.rhos} | {float(r.min()) for r in ext.rhos}) == 1
-
-
 def test_the_chain_keeps_the_goal_and_the_path_down_to_it(walker, small_tree):
     tree, _ = small_tree
     fl = tree.flat()
@@ -321,27 +296,6 @@ def test_the_chain_keeps_the_goal_and_the_path_down_to_it(walker, small_tree):
     # every piece of the sub-tree hands over inside it, and its branch pieces lead to the goal
     for p in sub.pieces:
         assert 0 <= p.next_piece < len(sub.pieces)
-
-
-def test_states_inside_a_rollout_funnel_walk_into_the_gait(walker, phase_branch):
-    from lqrtree.evaluation import success, rollouts
-    tree, _, ext = phase_branch
-    assert ext.success
-    t = tree.copy()
-    t.commit = True                               # as a build with these funnels marks its tree
-    t.add_node(ext.sols, ext.rhos, ext.parent_row, impacts=[True] * (len(ext.sols) - 1))
-    fl = t.flat()
-    rows = np.nonzero(np.array([t.pieces[p].node for p in fl.piece]) == 1)[0]
-    rng = np.random.default_rng(11)
-    X = []
-    while len(X) < 60:                            # fresh states, not the certificate's
-        r = rows[rng.integers(len(rows))]
-        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
-        if walker.admissible(x) and t.contains(x):
-            X.append(x)
-    ok = success(t, rollouts(t, np.array(X)))
-    print("inside a rollout funnel: success", ok.mean(), "level", float(ext.rhos[0][0]))
-    assert ok.mean() >= 0.9
 
 
 def test_a_lead_past_a_branchs_end_goes_on_along_its_parent(walker, small_tree):

@@ -40,7 +40,7 @@ def test_exclude_removes_a_state_from_every_branch_but_not_from_the_goal(small_p
     fl = tree.flat()
     branch_rows = np.nonzero(fl.piece > 0)[0]
     r = branch_rows[len(branch_rows) // 2]
-    x = fl.x0[r] + 0.3 * ellipsoid_samples(fl.S[r], fl.rho[r], 1, np.random.default_rng(2))[0]
+    x = fl.x0[r] + 0.3 * ellipsoid_samples(fl.form[r], fl.rho[r], 1, np.random.default_rng(2))[0]
     goal_rho = tree.pieces[0].rho.copy()
     assert r in tree.containing(x)
     n = tree.exclude(x)

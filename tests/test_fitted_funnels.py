@@ -8,7 +8,7 @@ from lqrtree import planner
 from lqrtree.evaluation import region_states, rollouts, success
 from lqrtree.funnels.fitted import FittedOptions, fitted_basin, fitted_funnel, passes
 from lqrtree.funnels.geometry import ellipsoid_samples, region_scale
-from lqrtree.funnels.rollout import goal_rollout_level, succeeds
+from lqrtree.funnels.rollout import succeeds
 from lqrtree.goal.cycle import CycleGoal
 from lqrtree.planner import build_options
 from lqrtree.systems import get_system
@@ -27,7 +27,7 @@ def branch(walker, walker_goal):
     """One branch onto the gait (a sample pushed off it), its funnel fitted to its rollouts."""
     tree = Tree(walker, goal=walker_goal)
     snap = planner.snapshot(tree, with_tree=True)
-    opts = build_options(walker, verifier="simulation", branch_funnel="fitted", leads_s=(0.3, 0.6, 0.9))
+    opts = build_options(walker, funnels="fitted", leads_s=(0.3, 0.6, 0.9))
     x_s = walker_goal.funnel.x0[20] + np.array([0.03, 0.0, 0.4, 0.2])
     ext = planner.extend(walker, snap, x_s, [0, 1], opts)
     assert ext.success, ext.reason
@@ -64,7 +64,7 @@ def _inside_branch(walker, t, k: int, seed: int) -> np.ndarray:
     X = []
     while len(X) < k:
         r = rows[rng.integers(len(rows))]
-        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+        x = fl.x0[r] + ellipsoid_samples(fl.form[r], fl.rho[r], 1, rng)[0]
         if walker.admissible(x) and t.contains(x):
             X.append(x)
     return np.array(X)
@@ -77,22 +77,6 @@ def test_states_inside_a_fitted_funnel_walk_into_the_gait(walker, branch):
     # (before the certificate's rollouts entered in the fitted form and its draw filled the
     # ellipsoid's volume, 5-10 % of such states failed: docs/walker.md)
     assert ok.mean() >= 0.98
-
-
-def test_a_fitted_funnel_holds_more_than_the_riccati_shape_certified_on_the_same_branch(walker, branch):
-    tree, t, _, ext = branch
-    level, _ = goal_rollout_level(tree, ext.sols, ext.parent_row, np.random.default_rng(2))
-    assert level > 0
-    D = region_scale(walker)
-
-    def volume(F, rho):                           # in region units
-        Fr = D[:, None] * F * D[None, :]
-        return rho ** (walker.n / 2) / np.sqrt(np.linalg.det(Fr))
-
-    fitted = np.mean([volume(F[k], r[k]) for F, r in zip(ext.forms, ext.rhos) for k in range(len(r))])
-    riccati = np.mean([volume(s.S[k], level) for s in ext.sols for k in range(len(s.t))])
-    print(f"mean slice volume: fitted {fitted:.3g}, S at its rollout level {riccati:.3g}")
-    assert fitted > 3 * riccati
 
 
 @pytest.mark.slow
@@ -149,7 +133,7 @@ def test_verdicts_at_the_hand_over_to_a_certified_parent_are_the_full_tests(walk
     rng = np.random.default_rng(7)
     lo = int(fl.offsets[first])
     rows = rng.integers(lo, len(fl.t), size=120)
-    Y = np.concatenate([ellipsoid_samples(fl.S[r], 1.0, 1, rng) for r in rows])
+    Y = np.concatenate([ellipsoid_samples(fl.form[r], 1.0, 1, rng) for r in rows])
     X = fl.x0[rows] + Y * rng.uniform(0.5, 6.0, 120)[:, None]
     full = succeeds(sub, X, rows, refine=True)
     import lqrtree.funnels.fitted as fitted
@@ -193,7 +177,7 @@ def test_fitted_forms_survive_the_tree_file(walker, branch, tmp_path):
     t.save(str(tmp_path / "tree.npz"))
     back = load(str(tmp_path / "tree.npz"))
     a, b = t.flat(), back.flat()
-    np.testing.assert_array_equal(a.S, b.S)
+    np.testing.assert_array_equal(a.form, b.form)
     np.testing.assert_array_equal(a.cost, b.cost)
     np.testing.assert_array_equal(a.rho, b.rho)
     assert back.commit
@@ -217,9 +201,9 @@ def test_a_block_whose_states_all_fail_has_no_funnel(walker, branch, monkeypatch
 
 def test_fitted_funnels_need_the_simulation_verifier(walker):
     with pytest.raises(ValueError, match="simulation verifier"):
-        build_options(walker, branch_funnel="fitted")
-    with pytest.raises(ValueError, match="unknown branch funnel"):
-        build_options(walker, verifier="simulation", branch_funnel="round")
+        build_options(walker, verifier="sampling", funnels="fitted")
+    with pytest.raises(ValueError, match="unknown funnels"):
+        build_options(walker, funnels="round")
 
 
 @pytest.fixture(scope="module")
@@ -246,7 +230,7 @@ def test_states_inside_the_fitted_basin_walk_under_the_gaits_controller(walker, 
     fl, rng, X = tree.flat(), np.random.default_rng(5), []
     while len(X) < 150:
         r = int(rng.integers(len(fl.t)))
-        x = fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0]
+        x = fl.x0[r] + ellipsoid_samples(fl.form[r], fl.rho[r], 1, rng)[0]
         if walker.admissible(x):
             X.append(x)
     X = np.array(X)

@@ -6,10 +6,7 @@ prints one ``error:`` line and exits 2.
 
 The trees are cheap on purpose (the whole module runs in well under a minute): a five-iteration
 pendulum build, and the walker's gait from periodic collocation with its periodic TVLQR, as a goal
-by its clock (with a core and a two-piece branch through a strike) and as a phase-indexed goal
-whose frame and forms are built by hand (sections along the flow, identity forms: the arrays such
-a goal stores, not a certificate), and as a goal certified on its post-impact section (a
-hand-made set on it, likewise).
+by its clock (with a core and a two-piece branch through a strike).
 """
 import io
 import json
@@ -24,11 +21,7 @@ import numpy as np
 import pytest
 
 from lqrtree.control import GridSolution
-from lqrtree.control.frame import TransverseFrame, unit
-from lqrtree.control.transverse import TransverseLQR
-from lqrtree.funnels.transverse import TransverseBasin, TransverseFunnel
-from lqrtree.funnels.levelset import LevelSet
-from lqrtree.goal import CycleGoal, SectionGoal, TransverseGoal
+from lqrtree.goal import CycleGoal
 from lqrtree.goal.gait import GaitOptions, find_limit_cycle
 from lqrtree.goal.riccati import periodic_tvlqr
 from lqrtree.planner import build, build_options
@@ -43,7 +36,7 @@ CASE_S = 10.0
 # ---- the trees ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    """{kind: path} of the four trees' files."""
+    """{kind: path} of the two trees' files."""
     d = tmp_path_factory.mktemp("fuzz")
     out = {}
     pend = get_system("pendulum")
@@ -60,12 +53,6 @@ def files(tmp_path_factory):
     clock.add_node([A, B], [np.full(40, 0.01), np.full(30, 0.01)], 30, impacts=[True], forms=[2 * A.S, 2 * B.S])
     clock.commit = True
     out["walker"] = _save(clock, d / "walker.npz")
-    out["transverse"] = _save(Tree(cg, goal=TransverseGoal(sol, np.full(G, 0.01), _basin(sol), {})),
-                              d / "transverse.npz")
-    # a goal certified on its post-impact section: a hand-made set (the arrays, not a certificate)
-    D, W = CompassGait.REGION_MARGIN.astype(float), np.eye(cg.n)[:, 1:]
-    out["section"] = _save(Tree(cg, goal=SectionGoal(cg, sol, np.full(G, 0.01), LevelSet(np.eye(cg.n - 1), 2),
-                                                     D, W, 2, {})), d / "section.npz")
     with pytest.MonkeyPatch.context() as mp:
         _short_entry(mp)
         for path in out.values():      # the kernels compile here (a minute where numba's cache is
@@ -76,22 +63,6 @@ def files(tmp_path_factory):
 def _save(tree, path):
     tree.save(path)
     return str(path)
-
-
-def _basin(sol) -> TransverseBasin:
-    """A transverse basin on the gait's grid: sections normal to the flow in region units."""
-    G, n = sol.x0.shape
-    p = n - 1
-    D = CompassGait.REGION_MARGIN.astype(float)
-    z = unit(sol.xd0 / D)
-    zd = np.gradient(z, sol.t, axis=0)
-    zd -= z * np.einsum("ki,ki->k", z, zd)[:, None]
-    fr = TransverseFrame(sol.t, sol.x0, sol.xd0, sol.u0, D, z, zd, unit(np.median(z, axis=0)), {})
-    eye = np.broadcast_to(np.eye(p), (G, p, p)).copy()
-    L = TransverseLQR(fr, np.zeros((G, p, p)), np.zeros((G, p, 1)), eye, np.zeros((G, p, p)),
-                      np.ones((G, 1, p)), np.eye(p), {})
-    core = TransverseFunnel(L, eye, np.zeros((G, p, p)), np.full(G, 0.01), {})
-    return TransverseBasin(core, np.full(G, 0.02), {})
 
 
 # ---- mutations ----------------------------------------------------------------------------------
@@ -157,7 +128,7 @@ def _array_mutations(arrays: dict, rng: np.random.Generator):
 
 def _form_mutations(arrays: dict, rng: np.random.Generator):
     """Forms made asymmetric, indefinite, singular or tiny on a random row; grids broken."""
-    for k in [k for k in ("S", "form", "goal_core_S", "tv_S", "tv_VS") if k in arrays]:
+    for k in [k for k in ("S", "form", "goal_core_S") if k in arrays]:
         S = arrays[k]
         r = int(rng.integers(len(S)))
         for what, f in (("asymmetric", lambda A: A + np.triu(np.ones_like(A), 1) * np.abs(A).max()),
@@ -232,8 +203,8 @@ def _meta_mutations(meta: dict, rng: np.random.Generator):
             yield f"system_params {k}: {v!r:.20}", _set(meta, ("system_params", k), v)
     yield "system_params: an unknown one", _set(meta, ("system_params", "wheels"), 4)
     for path in (("goal",), ("goal", "period_s"), ("goal", "basin"), ("goal", "basin", "periods"),
-                 ("goal_core_level",), ("goal_transverse",), ("goal_transverse", "frame"),
-                 ("goal_transverse", "basin"), ("build_report",), ("lookup",), ("branch_funnels",)):
+                 ("goal_core_level",), ("build_options",), ("build_options", "entry"),
+                 ("build_options", "entry", "candidates"), ("build_report",), ("lookup",), ("branch_funnels",)):
         for v in (-1, 0, 1e9, 10 ** 9, 1e300, float("nan"), "x", [], True, None):
             yield f"metadata {'.'.join(path)}: {v!r}", _set(meta, path, v)
 
@@ -356,7 +327,7 @@ def check(path: str, rng, limit: float | None = CASE_S) -> str:
 
 def _short_entry(monkeypatch):
     """The walker's entry by simulation as one 10 ms rollout per candidate: the entry path runs on
-    every mutation without its seconds of rollouts (the transverse goal's are in numpy)."""
+    every mutation without its seconds of rollouts."""
     monkeypatch.setattr(CompassGait, "entry_defaults", {"check_s": 0.01, "slack_s": 0.0})
 
 
@@ -365,7 +336,7 @@ def short_entry(monkeypatch):
     _short_entry(monkeypatch)
 
 
-@pytest.mark.parametrize("kind, seed", [("pendulum", 0), ("walker", 1), ("transverse", 2), ("section", 3)])
+@pytest.mark.parametrize("kind, seed", [("pendulum", 0), ("walker", 1)])
 def test_no_mutated_file_crashes_the_policy(kind, seed, files, tmp_path, short_entry):
     cases = list(mutations(files[kind], seed))
     assert len(cases) >= 100
@@ -392,21 +363,11 @@ def _arrays_meta(path):
 
 
 def test_the_goals_own_arrays_are_checked(files, tmp_path):
-    """A walker's core form and level, its goal's information, and a phase-indexed goal's frame,
-    forms and levels, a section goal's set: each edit one the policy could not run, each refused with its words."""
+    """A walker's core form and level and its goal's information: each edit one the policy could
+    not run, each refused with its words; a retired goal's file is refused by name."""
     clock, cm = _arrays_meta(files["walker"])
-    tv, tm = _arrays_meta(files["transverse"])
-    sec, sm = _arrays_meta(files["section"])
     core = clock["goal_core_S"].copy()
     core[5] = -core[5]
-    D = tv["tv_D"].copy()
-    D[1] = 0.0
-    z = tv["tv_z"].copy()
-    z[7] *= 2
-    VS = tv["tv_VS"].copy()
-    VS[3] = -VS[3]
-    tvt = tv["tv_t"].copy()
-    tvt[10] = tvt[9]
     stationary = clock["piece_table"].copy()
     stationary[0, 4] = 1                                    # a walker's goal as a fixed point's
     cases = [(dict(clock, goal_core_S=core), cm, r"core form 'goal_core_S' is not positive definite \(row 5\)"),
@@ -416,24 +377,15 @@ def test_the_goals_own_arrays_are_checked(files, tmp_path):
              (clock, dict(cm, goal={"period_s": float("nan")}), "period_s must be a finite positive number"),
              (clock, dict(cm, goal={"period_s": 1e6, "basin": {"periods": 100}}), "would take .* s"),
              (dict(clock, piece_table=stationary), cm, "stationary for a fixed point, and only then"),
-             (dict(tv, tv_D=D), tm, r"transverse frame is malformed \(scales, normals\)"),
-             (dict(tv, tv_z=z), tm, r"transverse frame is malformed"),
-             (dict(tv, tv_VS=VS), tm, r"'tv_VS' is not positive definite \(row 3\)"),
-             (dict(tv, tv_K=tv["tv_K"][:, :, :2]), tm, r"'tv_K' is malformed"),
-             (dict(tv, tv_u0=tv["tv_u0"].astype(complex)), tm, r"'tv_u0' is malformed \(dtype complex128"),
-             (dict(tv, tv_basin_rho=-tv["tv_basin_rho"]), tm, "transverse levels must be >= 0"),
-             (dict(tv, tv_t=tvt), tm, "transverse frame: its grid's times must increase in equal steps"),
-             (tv, dict(tm, goal_transverse={"frame": []}), "'goal_transverse' entry 'frame' must be a mapping"),
-             (dict(sec, sec_Q=-sec["sec_Q"]), sm, "the goal's section set is not a bounded set"),
-             (dict(sec, sec_W=sec["sec_W"][:, :2]), sm, "array 'sec_W' is malformed"),
-             (dict(sec, sec_D=sec["sec_D"].astype(str)), sm, r"'sec_D' is malformed \(dtype <U")]
+             (dict(clock, tv_t=clock["goal_core_S"][:, 0, 0]), cm, "phase-indexed or section goal, retired"),
+             (dict(clock, sec_Q=np.eye(3)), cm, "phase-indexed or section goal, retired")]
     for k, (arrays, meta, needle) in enumerate(cases):
         p = tmp_path / f"bad{k}.npz"
         p.write_bytes(_npz(arrays, meta))
         with pytest.raises(TreeFileError, match=needle) as err:
             load(p)
         assert str(p) in str(err.value)
-    for arrays, meta in ((clock, cm), (tv, tm), (sec, sm)):  # the files themselves load
+    for arrays, meta in ((clock, cm),):  # the file itself loads
         p = tmp_path / "good.npz"
         p.write_bytes(_npz(arrays, meta))
         assert load(p).goal.kind == "limit cycle"

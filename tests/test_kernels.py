@@ -172,7 +172,7 @@ def test_compiled_cart_pole_tree_rollouts_are_the_numpy_ones(monkeypatch):
     rng = np.random.default_rng(3)
     fl = tree.flat()
     rows = rng.choice(np.nonzero(fl.rho > 0)[0], 20)
-    inside = [fl.x0[r] + ellipsoid_samples(fl.S[r], 0.5 * fl.rho[r], 1, rng)[0] for r in rows]
+    inside = [fl.x0[r] + ellipsoid_samples(fl.form[r], 0.5 * fl.rho[r], 1, rng)[0] for r in rows]
     X0 = np.concatenate([inside, cp.sample_region.sample(rng, 20)])
 
     def run():

@@ -123,7 +123,7 @@ def test_compiled_lookup_picks_the_numpy_rows(small_pendulum_tree, monkeypatch):
     tree, _, _ = small_pendulum_tree
     fl, rng = tree.flat(), np.random.default_rng(7)
     rows = rng.choice(np.nonzero(fl.rho > 0)[0], 400)
-    inside = np.array([fl.x0[r] + ellipsoid_samples(fl.S[r], fl.rho[r], 1, rng)[0] for r in rows])
+    inside = np.array([fl.x0[r] + ellipsoid_samples(fl.form[r], fl.rho[r], 1, rng)[0] for r in rows])
     X = np.concatenate([inside, tree.system.eval_region.sample(rng, 300),
                         rng.uniform([-12, -30], [12, 30], (300, 2))])
     held = np.array([len(tree.containing(x)) > 0 for x in X])
@@ -134,8 +134,8 @@ def test_compiled_lookup_picks_the_numpy_rows(small_pendulum_tree, monkeypatch):
         fast = BatchPolicy(tr, root_only=root_only)
         slow = _numpy_policy(monkeypatch, lambda: BatchPolicy(tr, root_only=root_only))
         assert fast.fast.row is not None and slow.fast.row is None
-        got = np.array([fast.lookup_rows(x[None])[0] for x in X])
-        want = np.array([slow.lookup_rows(x[None])[0] for x in X])
+        got = np.array([fast.lookup(x[None])[0] for x in X])
+        want = np.array([slow.lookup(x[None])[0] for x in X])
         np.testing.assert_array_equal(got, want)
         if root_only:
             assert np.all(fl.piece[got] == 0)

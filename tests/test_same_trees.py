@@ -1,5 +1,7 @@
-"""The same seeds give the same trees as the code before the layout move (issue 21): digests of the
-tree files that 90638c0 built, seed by seed, kept in tests/data/reference_trees.json."""
+"""The same seeds give the same trees as the code before the layout move (issue 21) and before the
+walker's variants retired (issue 31): digests of the tree files that 90638c0 (fixed points,
+the walker's sampling tree) and fbf3f5f (the walker's simulation and fitted trees) built, seed by
+seed, kept in tests/data/reference_trees.json."""
 import json
 import os
 
@@ -60,12 +62,15 @@ def test_fixed_point_trees_are_the_ones_before_the_move(name, kw, reference, tmp
     assert_same(digest(str(tmp_path / "tree.npz")), reference[name])
 
 
-@pytest.mark.parametrize("verifier", ["sampling", "simulation"])
-def test_walker_trees_are_the_ones_before_the_move(verifier, walker_goal, reference, tmp_path):
+@pytest.mark.parametrize("name, verifier, funnels", [("sampling", "sampling", None),
+                                                     ("simulation-riccati", "simulation", "riccati"),
+                                                     ("fitted", "simulation", "fitted")])
+def test_walker_trees_are_the_ones_before_the_move(name, verifier, funnels, walker_goal, reference, tmp_path):
+    """The S-shaped funnels by the sampling and simulation verifiers, and fitted branch funnels
+    (the walker's default, on the clock's goal): the trees fbf3f5f built, before the variants
+    retired (issue 31)."""
     w = get_system("compass-gait")
-    kw = dict(max_iter=12, max_samples=30, seed=1)
-    if verifier == "simulation":
-        kw["walker_rollouts"] = "goal"
-    tree, _ = build(w, build_options(w, verifier=verifier, **kw), goal=walker_goal)
+    opts = build_options(w, verifier=verifier, funnels=funnels, max_iter=12, max_samples=30, seed=1)
+    tree, _ = build(w, opts, goal=walker_goal)
     tree.save(tmp_path / "tree.npz")
-    assert_same(digest(str(tmp_path / "tree.npz")), reference[f"compass-gait-{verifier}"])
+    assert_same(digest(str(tmp_path / "tree.npz")), reference[f"compass-gait-{name}"])

@@ -211,7 +211,7 @@ def test_planner_counts_a_failed_sos_branch(monkeypatch):
 
     monkeypatch.setattr(verifiers, "sos_rho", boom)
     # a sample the collocation connects (seeded): the branch reaches the verifier, which rejects it
-    ext = extend(p, Snapshot(fl.x0, fl.S, fl.rho, np.arange(len(fl.rho))), np.array([2.6, 0.5]), 0, opts)
+    ext = extend(p, Snapshot(fl.x0, fl.form, fl.rho, np.arange(len(fl.rho))), np.array([2.6, 0.5]), 0, opts)
     assert not ext.success and calls
     assert ext.reason == "verification failed (SosFailure: no level certified (test))"
     # a build counts every such branch as a failed sample, by reason, and grows nothing

@@ -50,23 +50,6 @@ def test_ipopt_solves_too(pendulum):
     assert res.solver == "ipopt"
 
 
-def test_an_end_at_a_free_phase_lies_on_its_curve_inside_the_window(pendulum):
-    from lqrtree.trajopt import PhaseEnd
-    # the curve: upright, the angle shifted along tau; the solver picks where on it to end
-    base, slope = np.asarray(pendulum.x_goal, float), np.array([0.1, 0.3])
-    curve = lambda tau: (base + tau * slope, slope)
-    end = PhaseEnd(curve, -0.5, 0.8, 0.0)
-    res = collocate(pendulum, np.array([2.5, 1.0]), None, rng=np.random.default_rng(0), end_phase=end)
-    assert res.success, res.status
-    tau = res.info["end_phase"]
-    assert -0.5 - 1e-9 <= tau <= 0.8 + 1e-9
-    np.testing.assert_allclose(res.trajectory.segments[-1].x[-1], curve(tau)[0], atol=1e-6)
-    # the fixed end at the same point is the same problem: its cost is no lower
-    fixed = collocate(pendulum, np.array([2.5, 1.0]), curve(tau)[0], rng=np.random.default_rng(0),
-                      guess=res.trajectory)
-    assert fixed.success and fixed.cost >= res.cost - 1e-4
-
-
 def _defects_and_jacobian(sys_, lay, z):
     from lqrtree.trajopt.defects import defect_pattern as _defect_pattern, segment_defects as _segment_defects
     rows, cols = _defect_pattern(lay)

@@ -19,7 +19,7 @@ def test_round_trip_preserves_everything(small_pendulum_tree, tmp_path):
     back = load(path)
     assert len(back.pieces) == len(tree.pieces)
     a, b = tree.flat(), back.flat()
-    for k in ("t", "x0", "u0", "S", "K", "rho", "tgo"):
+    for k in ("t", "x0", "u0", "form", "cost", "cost_dot", "K", "rho", "tgo"):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
     assert back.meta["build_report"] == tree.meta["build_report"]
     x = tree.pieces[-1].sol.x0[0]
@@ -323,7 +323,7 @@ def _meta_edits(meta):
     yield dict(meta, goal_core_level="x"), "'goal_core_level' must be a finite positive number"
     yield dict(meta, goal={"period_s": -1.0}), "period_s must be a finite positive number"
     yield dict(meta, goal={"basin": {"periods": 2.5}}), "basin periods must be a whole number"
-    yield dict(meta, goal_transverse={"frame": 3}), "'goal_transverse' entry 'frame' must be a mapping"
+    yield dict(meta, build_options=3), "'build_options' must be a mapping"
     yield dict(meta, system_params={"Q": [[1, 2], [3]]}), "entry 'Q' must be a number, an array"
     yield {k: v for k, v in meta.items() if k != "system"}, "names no system"
 

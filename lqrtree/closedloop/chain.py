@@ -50,8 +50,6 @@ class FlatRows:
     x0: np.ndarray       #: (R, n) nominal state
     u0: np.ndarray       #: (R, m) nominal input
     xd0: np.ndarray      #: (R, n) nominal state's velocity
-    S: np.ndarray        #: (R, n, n) the funnel's form (V = xbar' S xbar): :attr:`Piece.funnel_form`
-    Sdot: np.ndarray     #: (R, n, n) its time derivative
     K: np.ndarray        #: (R, m, n) TVLQR gain
     rho: np.ndarray      #: (R,) funnel level (V <= rho; 0: no funnel)
     piece: np.ndarray    #: (R,) the row's piece
@@ -59,7 +57,11 @@ class FlatRows:
     offsets: np.ndarray  #: (P + 1,) first row of each piece, then R
     tgo: np.ndarray      #: (R,) time to the goal along the chain of pieces (goal rows: 0)
     hw: np.ndarray       #: (R, n) half-widths of the funnel slice's bounding box
-    cost: np.ndarray     #: (R, n, n) TVLQR cost-to-go matrix (``S`` but where a form was fitted)
+    #: (R, n, n) the funnel's form F: the slice is {xbar' F xbar <= rho} (:attr:`Piece.funnel_form`:
+    #: the TVLQR's S scaled by a verified level, or a form fitted to rollouts)
+    form: np.ndarray
+    cost: np.ndarray     #: (R, n, n) the TVLQR's cost-to-go matrix S (V = xbar' S xbar)
+    cost_dot: np.ndarray  #: (R, n, n) its time derivative
 
 
 def half_widths(S: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -147,9 +149,10 @@ class Chain:
             return self._flat
         offs = np.cumsum([0] + [len(p.sol.t) for p in self.pieces])
         cat = {k: np.concatenate([getattr(p.sol, k) for p in self.pieces]) for k in PIECE_FIELDS}
-        cost = cat["S"]
+        cat["cost"], cat["cost_dot"] = cat.pop("S"), cat.pop("Sdot")
+        form = cat["cost"]
         if any(p.form is not None for p in self.pieces):
-            cat["S"] = np.concatenate([p.funnel_form for p in self.pieces])
+            form = np.concatenate([p.funnel_form for p in self.pieces])
         rho = np.concatenate([p.rho for p in self.pieces])
         piece = np.concatenate([np.full(len(p.sol.t), i) for i, p in enumerate(self.pieces)])
         index = np.concatenate([np.arange(len(p.sol.t)) for p in self.pieces])
@@ -166,7 +169,7 @@ class Chain:
             end_tgo[i] = 0.0 if q.node == 0 else q.sol.t[-1] - q.sol.t[p.next_index] + end_tgo[p.next_piece]
             tgo[offs[i]:offs[i + 1]] = p.sol.t[-1] - p.sol.t + end_tgo[i]
         self._flat = FlatRows(**cat, rho=rho, piece=piece, index=index, offsets=offs, tgo=tgo,
-                              hw=half_widths(cat["S"], rho), cost=cost)
+                              hw=half_widths(form, rho), form=form)
         return self._flat
 
     # ---- queries ----------------------------------------------------------------------------
@@ -175,7 +178,7 @@ class Chain:
         fl = self.flat()
         rows = slice(None) if rows is None else rows
         d = self.system.wrap(np.asarray(x, float) - fl.x0[rows])
-        return np.einsum("ki,kij,kj->k", d, fl.S[rows], d)
+        return np.einsum("ki,kij,kj->k", d, fl.form[rows], d)
 
     def containing(self, x: np.ndarray) -> np.ndarray:
         """Flat rows whose funnel slice contains x (box prefilter, then the quadratic form)."""

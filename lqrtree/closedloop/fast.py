@@ -30,7 +30,7 @@ class CompiledPaths:
         # trees without impacts, on a system with the base wrap and saturation: a call is one
         # compiled loop over the closed loops (kernels.batch_law), on these arrays
         self.fixed_point = None
-        if (kernels.available() and not tr.hybrid and tr.tv is None
+        if (kernels.available() and not tr.hybrid
                 and type(sys).wrap is System.wrap and type(sys).saturate is System.saturate):
             self.fixed_point = kernels.TrackingArrays.of(tr)
         #: the whole noise-free rollout of such a tree, compiled (kernels.fixed_point_rollout_kernel)
@@ -38,7 +38,7 @@ class CompiledPaths:
         # a walker's loops that never look up on their own (the verifiers' and entry's test
         # rollouts): simulate runs them in one compiled loop (kernels.rollout)
         self.walker = None
-        if tr.hybrid and tr.tv is None and not tr.relookup and tr.chooser is None:
+        if tr.hybrid and not tr.relookup and tr.chooser is None:
             self.walker = kernels.walker_rollout_kernel(tr)
 
     # ---- trees without impacts --------------------------------------------------------------
@@ -84,7 +84,7 @@ class CompiledPaths:
         x_prev, t_prev, u_prev = (c(tr.x_prev, dtype=float).copy(), c(tr.t_prev, dtype=float).copy(),
                                   c(tr.u_prev, dtype=float).copy())
         out = self.walker(x0, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt,
-                          tr.feedforward_lead, tr.impact_clock == "resync", stop_on_fall)
+                          tr.feedforward_lead, True, stop_on_fall)
         tr.piece, tr.offset, tr.x_prev, tr.t_prev, tr.u_prev = piece, offset, x_prev, t_prev, u_prev
         return out
 

@@ -16,15 +16,12 @@ a clock offset (its time on the piece is t + offset).  A call, given (t, X):
 5. with ``relookup``, a loop pushed out of its funnel (V > (1 + margin) rho) looks again, at most
    every ``relookup_period_s``, and switches to a funnel that holds it.
 
-On a phase-indexed goal (:class:`lqrtree.goal.TransverseGoal`) loops on the goal's piece take the
-transverse law at their own phase instead.  The compiled paths (:mod:`lqrtree.closedloop.fast`)
-run the same law in the same arithmetic.
+The compiled paths (:mod:`lqrtree.closedloop.fast`) run the same law in the same arithmetic.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ..control.transverse import transverse_law
 from ..trajectory import hermite_rows
 from .fast import CompiledPaths
 from .simulation import Rollout, simulate
@@ -38,10 +35,6 @@ class Tracker:
     relookup_margin: float = 1.0
     #: shortest time between two look-ups of one closed loop that is outside its funnel [s]
     relookup_period_s: float = 0.02
-    #: "resync": an impact restarts the clock at the post-impact piece's start, so phase errors
-    #: never outlive a step; "continue": the clock runs on through the impact (the timing the
-    #: saltation matrix linearises, nominals extended beyond their ends); docs/method.md
-    impact_clock: str = "resync"
     #: hybrid systems: feed forward the nominal input this fraction of a sample interval ahead
     feedforward_lead: float = 0.5
 
@@ -68,11 +61,6 @@ class Tracker:
         self.goal_piece = np.array([p.node == 0 for p in pieces])
         goal_rows = self.goal_piece[fl.piece]
         self.allowed = (goal_rows if root_only else True) & (fl.rho > 0)
-        # where no funnel holds the state: the least V/rho row of any funnel ("nearest"), or of
-        # the goal's ("goal"), as the system documents (docs/systems.md)
-        self.out_allowed = self.allowed
-        if sys.outside_fallback == "goal" and (self.allowed & goal_rows).any():
-            self.out_allowed = self.allowed & goal_rows
         # which holding funnel a state follows: the least time to go (verified funnels), or the
         # least cost-to-go V (funnels that start large and are falsified: with time to go, the
         # largest ones would take every state, whatever their distance)
@@ -87,21 +75,12 @@ class Tracker:
         self.commit = chain.commit
         #: how states that no funnel holds choose their funnel (None: the nearest, least V/rho)
         self.chooser = chooser
-        #: a phase-indexed goal: loops on the goal follow its transverse law, each with its own
-        #: phase, and states in its basin are sent to it
-        goal = chain.goal
-        self.tv = goal.transverse if goal is not None else None
-        #: a goal that certifies states beyond its rows (Goal.claims) has them sent to it first:
-        #: always for a phase-indexed goal, whose law reads no clock; otherwise on a policy's entries
-        #: and re-look-ups only (a tracker without re-look-ups, a verifier's test rollout, re-enters
-        #: after an unexpected impact by the rows alone, as its compiled twin does)
-        self.claims = goal is not None and goal.claims_beyond_rows and (self.tv is not None or relookup)
         self.piece = np.zeros(0, dtype=int)
         self.offset = np.zeros(0)
         self.fast = CompiledPaths(self)
 
     # ---- state --------------------------------------------------------------------------
-    _STATE = ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "goal_tau", "committed", "chosen")
+    _STATE = ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "committed", "chosen")
 
     def reset(self, batch: int = 1) -> None:
         self.piece = np.full(batch, -1)
@@ -110,7 +89,6 @@ class Tracker:
         self.t_prev = np.zeros(batch)
         self.u_prev = np.zeros((batch, self.sys.m))
         self.last_lookup = np.full(batch, -np.inf)
-        self.goal_tau = np.full(batch, np.nan)
         self.committed = np.zeros(batch, dtype=bool)
         self.chosen = np.zeros(batch, dtype=bool)
 
@@ -138,32 +116,11 @@ class Tracker:
 
     # ---- look-up ------------------------------------------------------------------------
     def lookup(self, X: np.ndarray) -> np.ndarray:
-        """Best flat row per state (:meth:`lookup_claimed`)."""
-        return self.lookup_claimed(X)[0]
-
-    def lookup_claimed(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Best flat row per state and whether the goal claims it: inside a funnel with the least
-        time to go (ties: deepest inside) or, for chains that look up by cost, the least V;
-        states in no funnel get the row with the smallest V / rho.  The states a goal claims
-        beyond its rows (:attr:`claims`) come first and go to the goal: a phase-indexed goal's
-        first row (its law reads no clock), else its row of least V / rho."""
-        claimed = np.zeros(len(X), bool)
-        if self.claims:
-            claimed = np.asarray(self.chain.goal.claims(self.sys, X), bool)
-        if not claimed.any():
-            return self.lookup_rows(X), claimed
-        out = np.zeros(len(X), dtype=int)
-        if self.tv is None:
-            out[claimed] = self.lookup_rows(X[claimed], goal_only=True)
-        if (~claimed).any():
-            out[~claimed] = self.lookup_rows(X[~claimed])
-        return out, claimed
-
-    def lookup_rows(self, X: np.ndarray, goal_only: bool = False) -> np.ndarray:
-        """:meth:`lookup` among the flat rows' funnel slices only (``goal_only``: the goal's)."""
-        fl = self.fl
-        allowed = self.allowed & self.goal_piece[fl.piece] if goal_only else self.allowed
-        if len(X) == 1 and self.fast.row is not None and not goal_only:
+        """Best flat row per state: inside a funnel with the least time to go (ties: deepest
+        inside) or, for chains that look up by cost, the least V; states in no funnel get the row
+        with the smallest V / rho."""
+        fl, allowed = self.fl, self.allowed
+        if len(X) == 1 and self.fast.row is not None:
             return np.array([self.fast.row(X[0])])        # the same choice, compiled
         if len(X) == 1:
             # one state (the single-loop controller): the chain's box-prefiltered containment test
@@ -180,33 +137,28 @@ class Tracker:
         for a in range(0, len(X), chunk):
             Xc = X[a:a + chunk]
             d = self.sys.wrap(Xc[:, None, :] - fl.x0[rows][None])
-            v = np.einsum("bki,kij,bkj->bk", d, fl.S[rows], d)
+            v = np.einsum("bki,kij,bkj->bk", d, fl.form[rows], d)
             ratio = v / fl.rho[rows]
             inside = ratio <= 1.0
             key = v if self.by_cost else fl.tgo[rows][None] + 1e-3 * ratio
             score = np.where(inside, key, np.inf)
             best_in = np.argmin(score, axis=1)
-            best_out = np.argmin(np.where(self.out_allowed[rows][None], ratio, np.inf), axis=1)
+            best_out = np.argmin(ratio, axis=1)
             out[a:a + chunk] = rows[np.where(inside.any(axis=1), best_in, best_out)]
         return out
 
     def holds(self, X: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Whether row r's funnel slice holds each state."""
         d = self.sys.wrap(X - self.fl.x0[r])
-        return np.einsum("bi,bij,bj->b", d, self.fl.S[r], d) <= self.fl.rho[r]
+        return np.einsum("bi,bij,bj->b", d, self.fl.form[r], d) <= self.fl.rho[r]
 
-    def enter_rows(self, X: np.ndarray, t: float, chosen: np.ndarray, rows: np.ndarray | None = None,
-                   claimed: np.ndarray | None = None):
+    def enter_rows(self, X: np.ndarray, t: float, chosen: np.ndarray, rows: np.ndarray | None = None):
         """Rows for loops entering at time t, whether each stays on its chain from now on (no
         re-look-up), and whether its chain was chosen by the ``chooser``.  ``chosen``: loops
         whose chain was chosen before (after an unexpected impact they look up plainly, as their
-        test rollout did, and stay committed); ``rows`` and ``claimed``: their
-        :meth:`lookup_claimed`, if made already."""
-        if rows is None:
-            r, claimed = self.lookup_claimed(X)
-        else:
-            r, claimed = rows, (np.zeros(len(X), bool) if claimed is None else claimed)
-        held = self.holds(X, r) | claimed
+        test rollout did, and stay committed); ``rows``: their :meth:`lookup`, if made already."""
+        r = self.lookup(X) if rows is None else rows
+        held = self.holds(X, r)
         commit = (held & self.commit) | chosen
         now = chosen.copy()
         ask = ~held & ~chosen if self.chooser is not None else np.zeros(len(X), dtype=bool)
@@ -239,7 +191,7 @@ class Tracker:
         for _ in range(2):
             i0, i1, a, x0 = self.nominal(tau, p)
             xd = (1 - a)[:, None] * fl.xd0[i0] + a[:, None] * fl.xd0[i1]
-            S = fl.S[r]
+            S = fl.form[r]
             d = self.sys.wrap(X - x0)
             step = np.einsum("bi,bij,bj->b", xd, S, d) / np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12)
             tau = np.clip(tau + np.clip(step, -self.h[p], self.h[p]), self.t0[p], self.tf[p])
@@ -255,8 +207,8 @@ class Tracker:
             return np.zeros(0, dtype=int)
         self.last_lookup[outside] = t[outside]
         # left the current funnel (noise, a push): switch if another funnel holds the state
-        r, claimed = self.lookup_claimed(X[outside])
-        holds = self.holds(X[outside], r) | claimed
+        r = self.lookup(X[outside])
+        holds = self.holds(X[outside], r)
         idx = np.nonzero(outside)[0][holds]
         self.piece[idx] = self.fl.piece[r[holds]]
         self.offset[idx] = self.fl.t[r[holds]] - t[idx]
@@ -304,12 +256,8 @@ class Tracker:
         """Enter the post-impact piece after an expected impact."""
         p = self.piece[idx]
         p_next = self.next_piece[p]
-        t_imp = self._impact_time(idx, t)
-        if self.impact_clock == "continue":
-            late = (t_imp + self.offset[idx]) - self.tf[p]
-            self.offset[idx] = self.t0[p_next] + late - t_imp
-        else:
-            self.offset[idx] = self.t0[p_next] - t_imp
+        # the clock restarts at the post-impact piece's start, so phase errors never outlive a step
+        self.offset[idx] = self.t0[p_next] - self._impact_time(idx, t)
         self.piece[idx] = p_next
 
     def resync_one(self, piece: int, offset: float, t_prev: float, x_prev: np.ndarray,
@@ -361,7 +309,7 @@ class Tracker:
         i0, i1, a, x0 = self.nominal(tau)
         a2 = a[:, None]
         d = self.sys.wrap(X - x0)
-        S = fl.S[i0]
+        S = fl.form[i0]
         rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         outside = np.einsum("bi,bij,bj->b", d, S, d) > (1.0 + self.relookup_margin) * rho
         if len(self._reenter(outside, t, X)):
@@ -379,28 +327,8 @@ class Tracker:
         else:
             u0 = (1 - a2) * fl.u0[i0] + a2 * fl.u0[i1]
         u = self.sys.saturate(u0 - np.einsum("bij,bj->bi", K, d))
-        if self.tv is not None:
-            u = self._goal_law(X, u, hit if self.hybrid and not new.all() else None)
         if self.hybrid:
             self.u_prev = u
-        return u
-
-    def _goal_law(self, X: np.ndarray, u: np.ndarray, struck) -> np.ndarray:
-        """Loops on the goal take the transverse law at their own phase (from the last one, from the
-        first section after a strike, by the global search when unknown)."""
-        on = self.stay[self.piece]
-        self.goal_tau[~on] = np.nan
-        if not on.any():
-            return u
-        fr = self.tv.core.frame
-        guess = self.goal_tau[on]
-        if struck is not None:
-            guess = np.where(struck[on], fr.t[0], guess)
-        guess = np.where(np.isfinite(guess), guess, -1e3)       # far off: the search takes over
-        tau, _ = fr.phase(X[on], guess)
-        self.goal_tau[on] = tau
-        u = u.copy()
-        u[on] = transverse_law(self.tv.core.lqr, self.sys, X[on], tau)
         return u
 
     def compiled_rollout(self, x0: np.ndarray, duration: float, dt: float, t0: float = 0.0,

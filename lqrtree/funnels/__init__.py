@@ -1,1 +1,1 @@
-"""Funnels and their certificates.  :mod:`.transverse`: the gait's phase-indexed funnel."""
+"""Funnels and their certificates: the verifiers (:mod:`.verifiers`), the walker's fitted funnels (:mod:`.fitted`)."""

@@ -179,7 +179,7 @@ def _in_parent_at_hand_over(sub, tr, roll, rows, tau0, branch_from: int, h: int)
     i0, i1, a, x0 = tr.nominal(tau, pp)
     r = np.where(a < 0.5, i0, i1)
     d = sys.wrap(X - x0)
-    v = np.einsum("bi,bij,bj->b", d, fl.S[r], d)
+    v = np.einsum("bi,bij,bj->b", d, fl.form[r], d)
     out[idx] = (fl.rho[r] > 0) & (v <= fl.rho[r])
     return out
 

@@ -48,7 +48,7 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
         i0, i1, a = pol.rows_at(tau)
         x0 = (1 - a[:, None]) * fl.x0[i0] + a[:, None] * fl.x0[i1]
         d = sys.wrap(xe - x0)
-        V = np.einsum("bi,bij,bj->b", d, fl.S[i0], d)
+        V = np.einsum("bi,bij,bj->b", d, fl.form[i0], d)
         rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
         struck = roll.impacts >= 1
         ok = struck & ~roll.fallen & (V <= rho)

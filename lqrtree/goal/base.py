@@ -1,6 +1,5 @@
 """What a tree grows towards, and how arriving there is judged: one :class:`Goal` type, a fixed
-point's here (:class:`FixedPointGoal`), a limit cycle's in :mod:`lqrtree.goal.cycle` and
-:mod:`lqrtree.goal.transverse`.
+point's here (:class:`FixedPointGoal`), a limit cycle's in :mod:`lqrtree.goal.cycle`.
 
 A goal knows its own pieces of the tree (node 0), its certified sets as tests on states
 (:meth:`Goal.holds`: ``"core"``, the set success is judged by; ``"basin"``, the set branches end
@@ -27,12 +26,6 @@ class Goal:
 
     #: "fixed point" or "limit cycle"
     kind: str = ""
-    #: a phase-indexed goal's transverse basin (its law drives loops on the goal's piece); None:
-    #: the goal is tracked by its clock like any piece
-    transverse = None
-    #: whether :meth:`claims` can hold states that no row's ellipsoid does (the policy then asks it
-    #: first: lqrtree.closedloop.tracking.Tracker.lookup_claimed)
-    claims_beyond_rows: bool = False
     #: what was measured when it was made (JSON-able; a tree file's ``meta["goal"]``)
     info: dict
 
@@ -44,11 +37,6 @@ class Goal:
         """Whether states X lie in the goal's certified set (``"core"``) or in the set that
         branches end in (``"basin"``)."""
         raise NotImplementedError
-
-    def claims(self, system, X: np.ndarray) -> np.ndarray:
-        """States that the goal's certified funnel holds beyond what its rows' ellipsoids say
-        (:meth:`lqrtree.tree.Tree.contains` asks it beside them); by default its rows say all."""
-        return np.zeros(len(np.atleast_2d(X)), dtype=bool)
 
     def success(self, system, roll, sigma: float = 0.0) -> np.ndarray:
         """SPEC §3's success per rollout (with noise ``sigma``, its noisy test)."""

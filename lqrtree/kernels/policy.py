@@ -98,7 +98,7 @@ class TrackingArrays(NamedTuple):
                           axis=1).astype(np.int64))
         pflt = c(np.stack([tr.t0, tr.tf, tr.h, tr.next_t], axis=1).astype(float))
         R = len(fl.rho)
-        rows = c(np.concatenate([fl.x0, fl.xd0, fl.u0, fl.K.reshape(R, -1), fl.S.reshape(R, -1),
+        rows = c(np.concatenate([fl.x0, fl.xd0, fl.u0, fl.K.reshape(R, -1), fl.form.reshape(R, -1),
                                  fl.rho[:, None]], axis=1), float)
         sysv = np.concatenate([sys.u_min, sys.u_max, sys.wrap_mask]).astype(float)
         return cls(pint, pflt, rows, sysv)
@@ -208,8 +208,8 @@ def batch_law(t, X, piece, offset, hand_over, limit, pint, pflt, rows, sysv, out
 def lookup_arrays(tr) -> tuple:
     """The arguments of :func:`lookup_one` after the state, for the tracker ``tr``'s chain."""
     c, fl = np.ascontiguousarray, tr.fl
-    return (c(fl.x0, float), c(fl.hw, float), c(fl.S, float), c(fl.rho, float), c(fl.tgo, float),
-            c(np.broadcast_to(tr.allowed, fl.rho.shape), bool), c(np.broadcast_to(tr.out_allowed, fl.rho.shape), bool),
+    return (c(fl.x0, float), c(fl.hw, float), c(fl.form, float), c(fl.rho, float), c(fl.tgo, float),
+            c(np.broadcast_to(tr.allowed, fl.rho.shape), bool), c(np.broadcast_to(tr.allowed, fl.rho.shape), bool),
             c(tr.sys.wrap_mask, bool), bool(tr.by_cost))
 
 

@@ -7,12 +7,13 @@ from .branch import verify_branch
 from .extend import alternative_starts, consistent_nominal, extend, goal_tree
 from .hybrid import advance, tree_guess
 from .loop import build
-from .options import BuildOptions, GoalEnd, GoalFunnel, WalkerOptions, WalkerRollouts, build_options, window
+from .options import BuildOptions, Funnels, WalkerOptions, build_options, default_funnels, window
 from .report import BuildReport, BuildState, Extension, Outcome
 from .run import falsification_block
 from .snapshot import Snapshot, TreeLinks, snapshot
 
-__all__ = ["BuildOptions", "BuildReport", "BuildState", "Extension", "GoalEnd", "GoalFunnel", "Outcome",
-           "Snapshot", "TreeLinks", "WalkerOptions", "WalkerRollouts", "advance", "alternative_starts",
-           "build", "build_options", "consistent_nominal", "extend", "falsification_block", "goal_tree",
+__all__ = ["BuildOptions", "BuildReport", "BuildState", "Extension", "Funnels", "Outcome",
+           "Snapshot", "TreeLinks", "WalkerOptions", "advance", "alternative_starts",
+           "build", "build_options", "consistent_nominal", "default_funnels", "extend",
+           "falsification_block", "goal_tree",
            "snapshot", "tree_guess", "verify_branch", "window"]

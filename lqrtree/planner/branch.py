@@ -1,6 +1,7 @@
 """A branch's funnel by the build's verifier: Lyapunov levels (``sampling``, ``sos``), or, for the
-``simulation`` verifier, a large level falsified later by the tree's samples (fixed points) or
-levels by rollouts to the goal (walkers with ``WalkerOptions.rollouts == "goal"``)."""
+``simulation`` verifier, a large level falsified later by the tree's samples (fixed points),
+levels falsified by rollouts into the parent's slice (walkers, ``funnels="riccati"``), or forms
+fitted to the branch's rollouts (walkers, ``funnels="fitted"``: :mod:`lqrtree.funnels.fitted`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +10,7 @@ from ..control import GridSolution
 from ..funnels.verifiers import get_verifier
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
-from .options import BranchFunnel, BuildOptions, WalkerRollouts
+from .options import BuildOptions, Funnels
 
 
 def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildOptions,
@@ -24,12 +25,25 @@ def verify_branch(sys: System, sol: GridSolution, rho_final: float, opts: BuildO
 
 
 def falsifies(sys: System, opts: BuildOptions) -> bool:
-    # not on walkers: large fresh funnels around a gait take every state off it (docs/walker.md)
+    # not on walkers: large fresh funnels around a gait take every state off it
+    # (docs/experiments/retired.md)
     return get_verifier(opts.verifier).falsifies_by_tree and opts.tree_falsification and not sys.hybrid
 
 
 def to_goal(sys: System, opts: BuildOptions) -> bool:
-    # walkers' branches certified by rollouts to the goal (lqrtree.funnels.rollout, .fitted)
-    w = opts.walker
-    return bool(sys.hybrid) and get_verifier(opts.verifier).falsifies_by_tree and (
-        w.rollouts == WalkerRollouts.GOAL or w.branch_funnel == BranchFunnel.FITTED)
+    # walkers' branches fitted to their rollouts and certified by rollouts to the goal
+    return bool(sys.hybrid) and opts.funnels == Funnels.FITTED
+
+
+def certificate(sys: System, opts: BuildOptions) -> str:
+    """The words of the certificate a branch of ``sys`` gets under ``opts`` (report.json's
+    ``certificate``): every accepted combination of verifier and funnels names its own."""
+    if to_goal(sys, opts):
+        return "fitted forms certified by rollouts into the goal's certified sets"
+    if falsifies(sys, opts):
+        return "levels falsified by the tree's rollouts (Reist & Tedrake)"
+    if opts.verifier == "simulation":
+        return "levels falsified by rollouts into the parent's funnel slice"
+    if opts.verifier == "sos":
+        return "sums of squares at sampled times" + (" (the strike by rollouts and SoS)" if sys.hybrid else "")
+    return "Lyapunov conditions at sampled boundary points" + (" (the strike by rollouts)" if sys.hybrid else "")

@@ -26,7 +26,8 @@ from .snapshot import Snapshot
 
 def goal_tree(sys: System, opts: BuildOptions, rng: np.random.Generator) -> Tree:
     """A tree holding only the goal (:func:`lqrtree.goal.certify.make_goal`)."""
-    return Tree(sys, goal=make_goal(sys, opts.verifier, opts.verifier_options, opts.walker.goal_funnel, rng))
+    return Tree(sys, goal=make_goal(sys, opts.verifier, opts.verifier_options, opts.funnels, rng,
+                                        opts.walker.fitted))
 
 
 def alternative_starts(sys: System, start: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
@@ -86,7 +87,7 @@ def extend(sys: System, snap: Snapshot, x_s: np.ndarray, seed, opts: BuildOption
     """
     if snap.links is not None:
         return extend_hybrid(sys, snap, x_s, seed, opts, stop)
-    x0, S, rho, rows = snap.x0, snap.S, snap.rho, snap.rows
+    x0, S, rho, rows = snap.x0, snap.form, snap.rho, snap.rows
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - x0)

@@ -6,19 +6,17 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
 
 from ..control import tvlqr
 from ..funnels.fitted import fitted_funnel
 from ..funnels.hybrid import hybrid_rho
-from ..funnels.rollout import goal_rollout_level
 from ..funnels.verifiers import get_verifier
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
 from ..trajectory import Segment, Trajectory
-from ..trajopt import PhaseEnd, collocate
+from ..trajopt import collocate
 from .branch import to_goal, verify_branch
-from .options import BranchFunnel, BuildOptions, GoalEnd
+from .options import BuildOptions
 from .report import Extension, Outcome
 from .snapshot import Snapshot, TreeLinks
 
@@ -75,44 +73,19 @@ def tree_guess(sys: System, links: TreeLinks, path, x_s: np.ndarray) -> Trajecto
     return Trajectory(segs)
 
 
-def gait_curve(links: TreeLinks):
-    """The gait (the goal's piece, flat rows offsets[0]..offsets[1]) as a C1 curve of its clock:
-    cubic Hermite through the rows' states and velocities (the policy's own interpolant)."""
-    a, b = int(links.offsets[0]), int(links.offsets[1])
-    spline = CubicHermiteSpline(links.t[a:b], links.x0[a:b], links.xd0[a:b], axis=0)
-    slope = spline.derivative()
-    return (a, b), lambda tau: (spline(tau), slope(tau))
-
-
 def plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop: StopCondition):
-    """Collocation from ``x_s`` to the tree ahead of flat row ``j``: the first of ``opts.walker.leads_s``
-    whose solve succeeds.  Returns (result or None, target row).  A target on the gait
-    (``goal_end == "phase"``) frees the end within the phase window around it."""
-    a, b = int(links.offsets[0]), int(links.offsets[1])
-    curve = None
+    """Collocation from ``x_s`` to the tree ahead of flat row ``j`` (through at most one strike):
+    the first of ``opts.walker.leads_s`` whose solve succeeds.  Returns (result or None, target
+    row)."""
     tried, res, target = set(), None, -1
     for lead in opts.walker.leads_s:
-        target, path, impacts = advance(links, j, lead, max_impacts=opts.walker.max_strikes)
+        target, path, impacts = advance(links, j, lead)
         if target in tried or links.rho[target] <= 0:
             continue                     # the tree ends before this lead, or outside its funnels
         tried.add(target)
         guess = tree_guess(sys, links, path, x_s)
-        if opts.walker.goal_end != GoalEnd.PHASE or not a <= target < b:
-            res = collocate(sys, x_s, links.x0[target], impacts=impacts, options=opts.collocation,
-                            rng=rng, guess=guess, stop=stop)
-        else:
-            if curve is None:
-                _, curve = gait_curve(links)
-            tg, w = links.t[a:b], opts.walker.phase_window_s
-            end = PhaseEnd(curve, max(tg[0], tg[target - a] - w), min(tg[-1], tg[target - a] + w),
-                           float(tg[target - a]))
-            res = collocate(sys, x_s, None, impacts=impacts, options=opts.collocation, rng=rng,
-                            guess=guess, stop=stop, end_phase=end)
-            if res.success:
-                # the tree links rows: snap the end to the gait's nearest row, solve once more
-                target = a + int(np.argmin(np.abs(tg - res.info["end_phase"])))
-                res = collocate(sys, x_s, links.x0[target], impacts=impacts,
-                                options=opts.collocation, rng=rng, guess=res.trajectory, stop=stop)
+        res = collocate(sys, x_s, links.x0[target], impacts=impacts, options=opts.collocation,
+                        rng=rng, guess=guess, stop=stop)
         if res.success or stop():
             break
     return res, target
@@ -121,16 +94,16 @@ def plan_hybrid(sys: System, links, j: int, x_s, rng, opts: BuildOptions, stop: 
 def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
                   stop: StopCondition = NEVER) -> Extension:
     """A walker's extension: nearest row by V / rho, a target ``opts.walker.leads_s`` ahead of it
-    along the tree (the first lead whose collocation succeeds; on the gait optionally anywhere near
-    it, ``opts.walker.goal_end``), hybrid collocation through the impacts on the way (up to
-    ``opts.walker.max_strikes``; impact times free), the tree's motion as the first guess, TVLQR
-    with the jump, and the funnels verified backwards — through the impact by
-    :func:`lqrtree.funnels.hybrid.hybrid_rho`."""
+    along the tree (the first lead whose collocation succeeds), hybrid collocation through the
+    impact on the way (impact times free), the tree's motion as the first guess, TVLQR with the
+    jump, and the funnels: fitted to the branch's rollouts (``funnels="fitted"``,
+    :func:`lqrtree.funnels.fitted.fitted_funnel`) or the verifier's levels on the TVLQR's S,
+    backwards through the impact (:func:`lqrtree.funnels.hybrid.hybrid_rho`)."""
     links = snap.links
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
     d = sys.wrap(x_s - snap.x0)
-    ratio = np.einsum("ki,kij,kj->k", d, snap.S, d) / snap.rho
+    ratio = np.einsum("ki,kij,kj->k", d, snap.form, d) / snap.rho
     j = int(snap.rows[int(np.argmin(ratio))])
     t = time.perf_counter()
     res, target = plan_hybrid(sys, links, j, x_s, rng, opts, stop)
@@ -144,25 +117,15 @@ def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
     tm["tvlqr"] = time.perf_counter() - t
     t = time.perf_counter()
     vo = opts.verifier_options
-    if to_goal(sys, opts):
-        if links.tree is None:
-            raise ValueError("rollouts to the goal need the tree: snapshot(tree, with_tree=True)")
-        if opts.walker.branch_funnel == BranchFunnel.FITTED:
-            try:
-                fitted, _ = fitted_funnel(links.tree, sols, target, rng)
-            except Exception as exc:
-                tm["verify"] = time.perf_counter() - t
-                return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
+    try:
+        if to_goal(sys, opts):
+            if links.tree is None:
+                raise ValueError("fitted funnels need the tree: snapshot(tree, with_tree=True)")
+            fitted, _ = fitted_funnel(links.tree, sols, target, rng, opts.walker.fitted)
             tm["verify"] = time.perf_counter() - t
             if fitted is None:
                 return Extension(False, Outcome.EMPTY, timings=tm)
             return Extension(True, Outcome.ADDED, sols, fitted[1], int(target), tm, forms=fitted[0])
-        level, _ = goal_rollout_level(links.tree, sols, target, rng)
-        tm["verify"] = time.perf_counter() - t
-        if not level > 0:
-            return Extension(False, Outcome.EMPTY, timings=tm)
-        return Extension(True, Outcome.ADDED, sols, [np.full(len(s.t), level) for s in sols], int(target), tm)
-    try:
         rhos = [None] * len(sols)
         rhos[-1] = verify_branch(sys, sols[-1], float(links.rho[target]), opts, rng, stop)
         for i in range(len(sols) - 2, -1, -1):

@@ -75,6 +75,7 @@ def build(system: System | str, opts: BuildOptions | None = None, *, progress=No
     counts."""
     sys = get_system(system) if isinstance(system, str) else system
     opts = opts or BuildOptions()
+    opts.check(sys)
     lag = window(opts)
     t_start = time.perf_counter()        # the report's wall time counts the workers' start too
     if stop is None:

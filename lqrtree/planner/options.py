@@ -1,14 +1,18 @@
 """Everything a build depends on (:class:`BuildOptions`, with a walker's own :class:`WalkerOptions`),
-checked where it is made: an unknown verifier, goal funnel, end or rollout target is a ValueError
-naming the choices, never a string that falls through to a default."""
+checked where it is made: an unknown verifier or funnel shape, or a combination that cannot be
+built (fitted funnels without the simulation verifier or on a fixed point), is a ValueError naming
+the choices, never a string that falls through to a default."""
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from enum import Enum
 
 from ..control.tvlqr import JUMPS
+from ..funnels.fitted import FittedOptions
 from ..funnels.options import VerifierOptions
 from ..funnels.verifiers import get_verifier
+from ..policy.entry import EntryOptions
 from ..trajopt import CollocationOptions
 
 
@@ -26,35 +30,12 @@ class _Choice(str, Enum):
         return self.value
 
 
-class GoalFunnel(_Choice):
-    """A walker's goal funnel: indexed by the cycle's clock (``time``; ``fitted``: the same with its
-    basin fitted per block to the gait's rollouts), certified on its post-impact section
-    (``sections``), or indexed by phase (``transverse``, docs/transverse.md)."""
-
-    TIME = "time"
-    SECTIONS = "sections"
-    FITTED = "fitted"
-    TRANSVERSE = "transverse"
-
-
-class GoalEnd(_Choice):
-    """Where a walker's branch onto the gait ends: its row a lead ahead, or anywhere near it."""
-
-    POINT = "point"
-    PHASE = "phase"
-
-
-class WalkerRollouts(_Choice):
-    """What a walker's branch rollouts must reach (``simulation`` verifier): the parent's funnel
-    slice (Reist & Tedrake's test) or the goal (the evaluation's success test)."""
-
-    PARENT = "parent"
-    GOAL = "goal"
-
-
-class BranchFunnel(_Choice):
-    """A walker's branch funnel shape: the TVLQR's S scaled (the paper's) or fitted per block of
-    rows to the branch's rollouts (:mod:`lqrtree.funnels.fitted`; ``simulation`` verifier)."""
+class Funnels(_Choice):
+    """A tree's funnel shapes.  ``riccati`` (the paper's): every piece's funnel is its TVLQR's S
+    scaled by the verifier's level, the walker's goal funnel by the cycle's clock.  ``fitted``
+    (walkers, the ``simulation`` verifier; the walker's default): the gait's basin and every
+    branch's funnels fitted per block of rows to their controllers' rollouts and certified by
+    rollouts into the goal's certified sets (:mod:`lqrtree.funnels.fitted`, docs/walker.md)."""
 
     RICCATI = "riccati"
     FITTED = "fitted"
@@ -68,35 +49,15 @@ class WalkerOptions:
     #: stop at the point nearest to it; the leads are tried in turn until one collocation succeeds
     #: (docs/walker.md)
     leads_s: tuple[float, ...] = (0.3, 0.5, 0.7, 0.9)
-    #: the goal's funnel indexed by the cycle's clock (lqrtree.goal.cycle), certified on the gait's
-    #: post-impact section (lqrtree.goal.sections) or indexed by phase (lqrtree.goal.transverse)
-    goal_funnel: GoalFunnel = GoalFunnel.TIME
-    #: a branch whose nearest row is on the gait ends at the gait's row a lead ahead ("point") or
-    #: anywhere on the gait within ``phase_window_s`` of that row ("phase": the end's phase is a
-    #: decision variable of the collocation, then snapped to the nearest row and solved again)
-    goal_end: GoalEnd = GoalEnd.POINT
-    #: half-width of that window [s]
-    phase_window_s: float = 0.15
-    #: heel strikes a branch may plan through on its way to its end (1 or 2)
-    max_strikes: int = 1
-    #: with the ``simulation`` verifier: what a branch's rollouts must reach
-    rollouts: WalkerRollouts = WalkerRollouts.PARENT
-    #: a branch's funnel: the TVLQR's S with the verifier's levels ("riccati"), or forms fitted to
-    #: its rollouts and certified by rollouts into the goal ("fitted"; ``simulation`` verifier)
-    branch_funnel: BranchFunnel = BranchFunnel.RICCATI
+    #: the blocks, training and test states of fitted funnels (``funnels="fitted"``)
+    fitted: FittedOptions = field(default_factory=FittedOptions)
 
     def __post_init__(self):
-        self.goal_funnel = GoalFunnel.of("goal_funnel", self.goal_funnel)
-        self.goal_end = GoalEnd.of("goal_end", self.goal_end)
-        self.rollouts = WalkerRollouts.of("walker rollouts", self.rollouts)
-        self.branch_funnel = BranchFunnel.of("branch funnel", self.branch_funnel)
+        if isinstance(self.fitted, dict):
+            self.fitted = FittedOptions(**self.fitted)
         self.leads_s = tuple(float(v) for v in self.leads_s)
         if not self.leads_s or min(self.leads_s) <= 0:
             raise ValueError(f"leads_s must be positive seconds, got {self.leads_s!r}")
-        if int(self.max_strikes) not in (1, 2):
-            raise ValueError(f"max_strikes must be 1 or 2, got {self.max_strikes!r}")
-        if not self.phase_window_s > 0:
-            raise ValueError(f"phase_window_s must be > 0, got {self.phase_window_s!r}")
 
 
 @dataclass
@@ -104,6 +65,8 @@ class BuildOptions:
     """Everything a build depends on (stored in the tree's metadata and its checkpoint)."""
 
     verifier: str = "sampling"
+    #: the funnels' shapes (:class:`Funnels`)
+    funnels: Funnels = Funnels.RICCATI
     seed: int = 0
     max_iter: int = 500          #: stop after this many consecutive covered-or-failed samples
     max_samples: int = 100_000   #: hard cap on samples drawn
@@ -137,24 +100,37 @@ class BuildOptions:
     window: int | None = None
     #: limit-cycle goals' own options
     walker: WalkerOptions = field(default_factory=WalkerOptions)
+    #: how a state that no funnel holds chooses its chain by simulation (the policy's entry; the
+    #: build asks it with ``skip_recovered``): the system's ``entry_defaults``
+    entry: EntryOptions = field(default_factory=EntryOptions)
 
     def __post_init__(self):
         get_verifier(self.verifier)          # an unknown name is an error before any work
+        self.funnels = Funnels.of("funnels", self.funnels)
         if isinstance(self.walker, dict):
             self.walker = WalkerOptions(**self.walker)
+        if isinstance(self.entry, dict):
+            self.entry = EntryOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.entry.items()})
         if self.jump not in JUMPS:
             raise ValueError(f"unknown jump {self.jump!r} (choose from {', '.join(JUMPS)})")
         for name in ("max_iter", "max_samples", "max_nodes", "workers", "substeps", "falsify_block"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)!r}")
-        if self.walker.branch_funnel == BranchFunnel.FITTED and self.verifier != "simulation":
-            raise ValueError("branch_funnel 'fitted' is certified by rollouts: it needs the "
-                             f"simulation verifier, not {self.verifier!r}")
+        if self.funnels == Funnels.FITTED and self.verifier != "simulation":
+            raise ValueError("fitted funnels are certified by rollouts: they need the simulation "
+                             f"verifier, not {self.verifier!r} (or choose funnels 'riccati')")
         if self.window is not None and int(self.window) < 0:
             raise ValueError(f"window must be >= 0, got {self.window}")
 
+    def check(self, system) -> None:
+        """The options that ``system`` cannot use are a ValueError (nothing falls through)."""
+        if self.funnels == Funnels.FITTED and not system.hybrid:
+            raise ValueError(f"fitted funnels are for limit-cycle goals; {system.name} has a fixed "
+                             "point (choose funnels 'riccati')")
+
     def to_json(self) -> dict:
-        return asdict(self)
+        """Plain JSON types (as a tree file and report.json read back)."""
+        return json.loads(json.dumps(dict(asdict(self), funnels=self.funnels.value)))
 
 
 def window(opts: BuildOptions) -> int:
@@ -166,29 +142,43 @@ def window(opts: BuildOptions) -> int:
     return 4 * (opts.workers - 1) if opts.window is None else int(opts.window)
 
 
-#: the walker's options by the names ``build_options`` and the command line give them
-_WALKER_NAMES = {"leads_s": "leads_s", "goal_funnel": "goal_funnel", "goal_end": "goal_end",
-                 "phase_window_s": "phase_window_s", "max_strikes": "max_strikes", "walker_rollouts": "rollouts",
-                 "branch_funnel": "branch_funnel"}
+#: the walker's options by the names ``build_options`` gives them
+_WALKER_NAMES = ("leads_s",)
 
 
-def build_options(system, verifier: str | None = None, **overrides) -> BuildOptions:
-    """``system``'s documented build options (its ``default_verifier``, ``collocation_defaults``,
-    ``verifier_defaults`` and ``build_defaults``: plain data on the model, which imports no planner), with
-    ``overrides`` (BuildOptions fields, or the walker's by the names of :data:`_WALKER_NAMES`)
-    applied; None values leave the default.  A walker's option for a system with a fixed point
-    is a ValueError, an unknown name a TypeError."""
+def default_funnels(system, verifier: str) -> Funnels:
+    """``system``'s funnels under ``verifier``: its ``default_funnels`` where the verifier can
+    certify them (fitted funnels need the ``simulation`` verifier), else the paper's."""
+    funnels = Funnels.of("funnels", getattr(system, "default_funnels", "riccati"))
+    return funnels if funnels != Funnels.FITTED or verifier == "simulation" else Funnels.RICCATI
+
+
+def build_options(system, verifier: str | None = None, funnels: str | None = None,
+                  **overrides) -> BuildOptions:
+    """``system``'s documented build options (its ``default_verifier``, ``default_funnels``,
+    ``collocation_defaults``, ``verifier_defaults``, ``entry_defaults`` and ``build_defaults``:
+    plain data on the model, which imports no planner), with ``overrides`` (BuildOptions fields,
+    or the walker's ``leads_s``) applied; None values leave the default.  ``funnels`` None: the
+    system's where ``verifier`` certifies them (:func:`default_funnels`).  An option that
+    ``system`` cannot use is a ValueError, an unknown name a TypeError."""
     overrides = {k: v for k, v in overrides.items() if v is not None}
-    walker = {_WALKER_NAMES[k]: overrides.pop(k) for k in list(overrides) if k in _WALKER_NAMES}
+    walker = {k: overrides.pop(k) for k in list(overrides) if k in _WALKER_NAMES}
     if walker and not system.hybrid:
         raise ValueError(f"{next(iter(walker))} is for limit-cycle goals; {system.name} has a fixed point")
     known = set(BuildOptions.__dataclass_fields__)
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise TypeError(f"unknown build option {unknown[0]!r}")
-    base = dict(getattr(system, "build_defaults", {}), verifier=verifier or system.default_verifier,
+    verifier = verifier or system.default_verifier
+    if funnels is not None and Funnels.of("funnels", funnels) == Funnels.FITTED and not system.hybrid:
+        BuildOptions(funnels=funnels, verifier="simulation").check(system)
+    base = dict(getattr(system, "build_defaults", {}), verifier=verifier,
+                funnels=funnels or default_funnels(system, verifier),
                 collocation=CollocationOptions(**system.collocation_defaults),
-                verifier_options=VerifierOptions(**system.verifier_defaults))
+                verifier_options=VerifierOptions(**system.verifier_defaults),
+                entry=EntryOptions(**system.entry_defaults))
     if walker:
         base["walker"] = WalkerOptions(**walker)
-    return BuildOptions(**{**base, **overrides})
+    opts = BuildOptions(**{**base, **overrides})
+    opts.check(system)
+    return opts

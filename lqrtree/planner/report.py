@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field, fields
 from enum import Enum
 
 import numpy as np
+from scipy.stats import beta
 
 from .. import __version__
 from ..control import GridSolution
@@ -42,6 +43,10 @@ class Extension:
         return f"{self.outcome.value} ({self.detail})" if self.detail else self.outcome.value
 
 
+#: SPEC §3's branch_rate window: the build's last MAXITER (500) samples
+BRANCH_WINDOW = 500
+
+
 @dataclass
 class BuildReport:
     system: str
@@ -64,9 +69,22 @@ class BuildReport:
     #: the samples counted when each branch was added: how fast samples still add branches
     nodes_added_at: list = field(default_factory=list)
     version: str = __version__
+    #: the funnels' shapes (``riccati`` or ``fitted``) and every option the build used
+    funnels: str = "riccati"
+    #: the branches' certificate in words (:func:`lqrtree.planner.branch.certificate`)
+    certificate: str = ""
+    build_options: dict = field(default_factory=dict)
+
+    def branch_rate(self, window: int = BRANCH_WINDOW) -> dict:
+        """SPEC §3's ``branch_rate``: the share of the last ``window`` samples (all, where fewer)
+        that added a branch, with its one-sided 95 % Clopper-Pearson upper bound."""
+        w = min(int(window), self.samples)
+        k = sum(1 for s in self.nodes_added_at if s > self.samples - w)
+        upper = 1.0 if w == 0 or k == w else float(beta.ppf(0.95, k + 1, w - k))
+        return {"window": w, "rate": k / w if w else 0.0, "upper_95": upper}
 
     def to_json(self) -> dict:
-        return asdict(self)
+        return dict(asdict(self), branch_rate=self.branch_rate())
 
 
 @dataclass

@@ -16,7 +16,7 @@ from ..policy import BatchPolicy
 from ..stopping import NEVER, StopCondition, Stopped
 from ..systems.base import System
 from ..tree import Tree
-from .branch import falsifies, to_goal
+from .branch import certificate, falsifies, to_goal
 from .extend import ExtensionContext, goal_tree, run_extension
 from .options import BuildOptions
 from .report import BuildReport, BuildState, Extension, finish, report_from
@@ -77,7 +77,8 @@ class Run:
     @classmethod
     def fresh(cls, sys: System, opts: BuildOptions, goal: Goal | None, t_start: float | None = None) -> "Run":
         t_start = time.perf_counter() if t_start is None else t_start
-        rep = BuildReport(sys.name, opts.verifier, opts.seed)
+        rep = BuildReport(sys.name, opts.verifier, opts.seed, funnels=str(opts.funnels),
+                          certificate=certificate(sys, opts), build_options=opts.to_json())
         tv = time.perf_counter()
         if goal is not None:
             tree = Tree(sys, goal=goal)

@@ -23,7 +23,7 @@ class TreeLinks:
     x0: np.ndarray
     u0: np.ndarray
     xd0: np.ndarray
-    S: np.ndarray        #: the funnels' forms (:attr:`lqrtree.closedloop.chain.FlatRows.S`)
+    form: np.ndarray     #: the funnels' forms (:attr:`lqrtree.closedloop.chain.FlatRows.form`)
     rho: np.ndarray
     cost: np.ndarray     #: the TVLQR's cost-to-go (a branch's final condition)
     next_piece: np.ndarray
@@ -33,11 +33,12 @@ class TreeLinks:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """The rows of the tree with a funnel (x0, S, rho and their flat row numbers ``rows``) and, for
+    """The rows of the tree with a funnel (x0, the funnels' forms, rho and their flat row numbers
+    ``rows``) and, for
     walkers, the ``links`` that :func:`lqrtree.planner.hybrid.advance` follows along the tree."""
 
     x0: np.ndarray
-    S: np.ndarray
+    form: np.ndarray
     rho: np.ndarray
     rows: np.ndarray
     links: TreeLinks | None = None
@@ -49,11 +50,11 @@ def snapshot(tree: Tree, with_tree: bool = False) -> Snapshot:
     fl = tree.flat()
     rows = np.nonzero(fl.rho > 0)[0]
     if not tree.system.hybrid:
-        return Snapshot(fl.x0[rows], fl.S[rows], fl.rho[rows], rows)
+        return Snapshot(fl.x0[rows], fl.form[rows], fl.rho[rows], rows)
     # walkers plan onto a point ahead along the tree, so they need its chains of pieces too
     links = TreeLinks(tree.copy() if with_tree else None,      # a copy: the build's tree grows on
-                      fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.S, fl.rho, fl.cost,
+                      fl.offsets, fl.t, fl.x0, fl.u0, fl.xd0, fl.form, fl.rho, fl.cost,
                       np.array([p.next_piece for p in tree.pieces]),
                       np.array([p.next_index for p in tree.pieces]),
                       np.array([p.impact for p in tree.pieces]))
-    return Snapshot(fl.x0[rows], fl.S[rows], fl.rho[rows], rows, links)
+    return Snapshot(fl.x0[rows], fl.form[rows], fl.rho[rows], rows, links)

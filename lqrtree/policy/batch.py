@@ -16,6 +16,15 @@ def entry_default(sys, relookup: bool = True, root_only: bool = False, entry: bo
     return relookup and not root_only and sys.outside_fallback == "simulation"
 
 
+def entry_options(tree) -> EntryOptions:
+    """The entry settings the tree was built with (its build options record them), else its
+    system's ``entry_defaults``."""
+    recorded = tree.meta.get("build_options", {}).get("entry")     # checked by lqrtree.treefile
+    if recorded:
+        return EntryOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
+    return EntryOptions(**tree.system.entry_defaults)
+
+
 class BatchPolicy(Tracker):
     """The tree's policy over B closed loops (``root_only``: the goal's controller alone;
     ``relookup``: loops pushed out of their funnel look again; ``entry``: as
@@ -25,7 +34,7 @@ class BatchPolicy(Tracker):
                  relookup_margin: float | None = None, entry: bool | None = None):
         #: states that no funnel holds choose their funnel by rollouts on the model
         self.entry = entry_default(tree.system, relookup, root_only, entry)
-        chooser = EntryBySimulation(EntryOptions(**tree.system.entry_defaults)) if self.entry else None
+        chooser = EntryBySimulation(entry_options(tree)) if self.entry else None
         super().__init__(tree, root_only=root_only, relookup=relookup, relookup_margin=relookup_margin,
                          chooser=chooser)
         self.tree = tree

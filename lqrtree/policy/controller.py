@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from .. import kernels
-from ..control.transverse import transverse_law
 from .batch import BatchPolicy
 
 
@@ -14,8 +13,8 @@ class TreeController:
 
     The :class:`BatchPolicy`'s decisions on one loop.  Where numba runs, its per-call tracking is
     one compiled call (lqrtree.kernels.control_kernel, the tracking law's twin: numpy's per-call
-    overhead dominates for a single state), with impacts, entries, look-ups and a transverse
-    goal's law in Python around it; elsewhere it is the batch policy on a batch of one.
+    overhead dominates for a single state), with impacts, entries and look-ups in Python around
+    it; elsewhere it is the batch policy on a batch of one.
     """
 
     def __init__(self, tree, root_only: bool = False, entry: bool | None = None):
@@ -27,7 +26,7 @@ class TreeController:
         self._step = kernels.control_kernel(b)
         if self._step is not None:
             self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, 2.0, False, 0.0, np.empty(len(self._umin)))
-            b.lookup_rows(b.fl.x0[:1].copy())
+            b.lookup(b.fl.x0[:1].copy())
         self.reset()
 
     def reset(self) -> None:
@@ -38,22 +37,21 @@ class TreeController:
         self._t_prev = 0.0
         self._u_prev = np.zeros(len(self._umin))
         self._last_lookup = -np.inf
-        self._goal_tau, self._x_prev_goal = None, None
         self._committed = False
         self._chosen = False
         self._looked = None
 
-    def _lookup(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """BatchPolicy.lookup_claimed of x; the last answer again for the same state (a loop that
-        enters outside every funnel is looked up a second time by the same call: :meth:`_relook`)."""
+    def _lookup(self, x: np.ndarray) -> np.ndarray:
+        """BatchPolicy.lookup of x; the last answer again for the same state (a loop that enters
+        outside every funnel is looked up a second time by the same call: :meth:`_relook`)."""
         if self._looked is None or not np.array_equal(self._looked[0], x):
-            self._looked = (x.copy(), *self._b.lookup_claimed(x[None]))
-        return self._looked[1], self._looked[2]
+            self._looked = (x.copy(), self._b.lookup(x[None]))
+        return self._looked[1]
 
     def _enter(self, t: float, x: np.ndarray) -> None:
         b = self._b
-        rows, claimed = self._lookup(x)
-        r, commit, chosen = b.enter_rows(x[None], t, np.array([self._chosen]), rows.copy(), claimed)
+        rows = self._lookup(x)
+        r, commit, chosen = b.enter_rows(x[None], t, np.array([self._chosen]), rows.copy())
         self._p = int(b.fl.piece[r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
         self._committed, self._chosen = bool(commit[0]), bool(chosen[0])
@@ -82,8 +80,6 @@ class TreeController:
         if self._p < 0:
             self._enter(t, x)
         u = self._track_compiled(t, x, hold)
-        if b.tv is not None:
-            u = self._goal_law(x, u)
         self._u_prev = u
         return u
 
@@ -91,10 +87,9 @@ class TreeController:
         """Pushed out of the funnel being tracked: take another one if it holds the state (True)."""
         fl = self._b.fl
         self._last_lookup = t
-        rows, claimed = self._lookup(x)
-        r = int(rows[0])
+        r = int(self._lookup(x)[0])
         dn = self._b.sys.wrap(x - fl.x0[r])
-        if claimed[0] or dn @ fl.S[r] @ dn <= fl.rho[r]:
+        if dn @ fl.form[r] @ dn <= fl.rho[r]:
             self._p = int(fl.piece[r])
             self._offset = float(fl.t[r]) - t
             return True
@@ -112,20 +107,6 @@ class TreeController:
         if check and outside and not b.stay[self._p] and self._relook(t, x):
             self._p, self._offset, _ = self._step(t, x, self._p, self._offset, limit, ff, lead, u)
         return u
-
-    def _goal_law(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """BatchPolicy._goal_law for this loop (its phase kept from call to call)."""
-        b = self._b
-        if not b.stay[self._p]:
-            self._goal_tau = None
-            return u
-        fr = b.tv.core.frame
-        guess = None if self._goal_tau is None else np.array([self._goal_tau])
-        if guess is not None and self._x_prev_goal is not None and b.sys.impact_detected(self._x_prev_goal, x):
-            guess = np.array([fr.t[0]])
-        tau, _ = fr.phase(x[None], guess)
-        self._goal_tau, self._x_prev_goal = float(tau[0]), x.copy()
-        return transverse_law(b.tv.core.lqr, b.sys, x[None], tau)[0]
 
     @property
     def piece(self) -> int:

@@ -52,7 +52,7 @@ def candidates(policy, X: np.ndarray, k: int, shifts_s=()) -> np.ndarray:
     out = np.empty((len(X), k), dtype=int)
     for i, x in enumerate(X):
         d = policy.sys.wrap(x[None] - fl.x0[rows])
-        ratio = np.einsum("ki,kij,kj->k", d, fl.S[rows], d) / fl.rho[rows]
+        ratio = np.einsum("ki,kij,kj->k", d, fl.form[rows], d) / fl.rho[rows]
         order = np.argsort(ratio, kind="stable")
         _, first = np.unique(piece[order], return_index=True)
         out[i] = rows[order[np.sort(first)][:k]]
@@ -78,7 +78,7 @@ def _in_goal(policy, t: float, X: np.ndarray) -> np.ndarray:
     d = policy.sys.wrap(X - x0)
     fl = policy.fl
     rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
-    return on & (np.einsum("bi,bij,bj->b", d, fl.S[i0], d) <= rho)
+    return on & (np.einsum("bi,bij,bj->b", d, fl.form[i0], d) <= rho)
 
 
 class EntryBySimulation:

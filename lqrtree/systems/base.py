@@ -157,15 +157,17 @@ class System:
         raise NotImplementedError(f"{self.name} has no drawing")
 
     #: which funnel the policy follows from a state that no funnel holds: "nearest" (least V/rho
-    #: of all), "goal" (least V/rho of the goal's own funnel, i.e. the goal controller) or
-    #: "simulation" (the first of the nearest candidates whose rollout on the model enters the goal,
-    #: :mod:`lqrtree.entry`, with ``entry_defaults`` as its EntryOptions; else the nearest)
+    #: of all) or "simulation" (the first of the nearest candidates whose rollout on the model
+    #: enters the goal, :mod:`lqrtree.policy.entry`, with ``entry_defaults`` as its EntryOptions;
+    #: else the nearest)
     outside_fallback: str = "nearest"
     entry_defaults: dict = {}
 
-    #: documented planning defaults, read by :func:`lqrtree.defaults.build_options` (plain data:
+    #: documented planning defaults, read by :func:`lqrtree.planner.build_options` (plain data:
     #: the model imports nothing of the planners)
     default_verifier: str = "sampling"
+    #: "riccati" (the paper's) or "fitted" (limit cycles: :class:`lqrtree.planner.options.Funnels`)
+    default_funnels: str = "riccati"
     collocation_defaults: dict = {}
     verifier_defaults: dict = {}
     #: BuildOptions fields of the system's own (e.g. ``skip_recovered``)

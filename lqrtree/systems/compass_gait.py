@@ -127,6 +127,10 @@ class CompassGait(Model):
     #: from states in no funnel, the first of the 256 nearest candidates whose rollout on the model
     #: walks into the gait's basin, else the nearest (least V/rho; docs/systems.md)
     outside_fallback = "simulation"
+    #: funnels fitted to the controllers' rollouts, certified by them (docs/walker.md: at the paper's
+    #: success they hold five times the share of the region its S-shaped funnels hold)
+    default_verifier = "simulation"
+    default_funnels = "fitted"
     #: the gait's post-impact state with its velocities pushed (+0.34, +0.06) rad/s (`make demo`)
     demo_x0 = (0.1759, -0.1759, 0.6, 0.8)
 

@@ -3,6 +3,6 @@
 options (:mod:`.options`)."""
 from .collocation import collocate
 from .defects import autodiff_constraint
-from .options import CollocationOptions, CollocationResult, PhaseEnd
+from .options import CollocationOptions, CollocationResult
 
-__all__ = ["CollocationOptions", "CollocationResult", "PhaseEnd", "autodiff_constraint", "collocate"]
+__all__ = ["CollocationOptions", "CollocationResult", "autodiff_constraint", "collocate"]

@@ -21,20 +21,18 @@ from ..stopping import NEVER, StopCondition
 from ..systems.base import System
 from ..trajectory import Segment, Trajectory
 from .defects import Layout, autodiff_constraint, defect_pattern, model_derivatives, segment_defects
-from .options import CollocationOptions, CollocationResult, PhaseEnd, Timeout
+from .options import CollocationOptions, CollocationResult, Timeout
 
 
 def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None, *,
               impacts: int = 0, periodic: bool = False, options: CollocationOptions | None = None,
               rng: np.random.Generator | None = None,
               guess: Trajectory | None = None,
-              extra_constraints=None, stop: StopCondition = NEVER,
-              end_phase: PhaseEnd | None = None) -> CollocationResult:
+              extra_constraints=None, stop: StopCondition = NEVER) -> CollocationResult:
     """Plan from ``x_start`` to ``x_end`` through ``impacts`` impacts (mode sequence of
     ``impacts + 1`` segments), or a periodic orbit (``periodic=True``: x_start = reset(x_end)).
 
-    ``x_start``/``x_end`` may be None (free); ``end_phase`` puts the end on a curve at a free
-    phase instead (``info["end_phase"]`` is the phase found).  Failures (infeasible, timed out, solver error) come
+    ``x_start``/``x_end`` may be None (free).  Failures (infeasible, timed out, solver error) come
     back as ``success=False``, never as exceptions.  ``stop`` ends a solve early once it
     holds (a build's :class:`lqrtree.stopping.StopCondition`: out of time or interrupted).
     """
@@ -45,21 +43,21 @@ def collocate(sys: System, x_start: np.ndarray | None, x_end: np.ndarray | None,
     gc.disable()
     try:
         return _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess,
-                          extra_constraints, stop, end_phase)
+                          extra_constraints, stop)
     finally:
         if was:
             gc.enable()
 
 
 def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extra_constraints,
-               stop, end_phase) -> CollocationResult:
+               stop) -> CollocationResult:
     opt = options or CollocationOptions()
     rng = rng or np.random.default_rng(0)
     n, m = sys.n, sys.m
     nseg = impacts + 1
     lay = Layout(n, m, [opt.knots] * nseg)
     prog = MathematicalProgram()
-    size = lay.size + (end_phase is not None)          # the free end phase is the last variable
+    size = lay.size
     z = prog.NewContinuousVariables(size, "z")
     t_start = time.perf_counter()
 
@@ -148,13 +146,6 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
         prog.AddBoundingBoxConstraint(x_start, x_start, z[lay.x_idx[0][0]])
     if x_end is not None:
         prog.AddBoundingBoxConstraint(x_end, x_end, z[lay.x_idx[-1][-1]])
-    if end_phase is not None:
-        def on_curve(zv):
-            xc, dxc = end_phase.curve(float(zv[n]))
-            return zv[:n] - xc, np.hstack([np.eye(n), -np.asarray(dxc, float)[:, None]])
-        prog.AddConstraint(autodiff_constraint(on_curve), np.zeros(n), np.zeros(n),
-                           np.concatenate([z[lay.x_idx[-1][-1]], z[-1:]]))
-        prog.AddBoundingBoxConstraint(end_phase.lo, end_phase.hi, z[-1])
     for s in range(nseg):
         U_vars = z[lay.u_idx[s]].ravel()
         N = lay.knots[s]
@@ -185,8 +176,6 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
     def initial_guess(variant: int) -> np.ndarray:
         vrng = np.random.default_rng([guess_seed, variant])
         z0 = np.zeros(size)
-        if end_phase is not None:
-            z0[-1] = end_phase.guess
         if guess is not None and variant == 0:
             for s, seg in enumerate(guess.segments[:nseg]):
                 tq = np.linspace(seg.t0, seg.tf, lay.knots[s])
@@ -196,8 +185,7 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
                 z0[lay.T_idx[s]] = np.clip(seg.tf - seg.t0, *opt.duration_bounds)
             return z0
         xa = x_start if x_start is not None else (x_end if x_end is not None else np.zeros(n))
-        xb = x_end if x_end is not None else (
-            end_phase.curve(end_phase.guess)[0] if end_phase is not None else xa)
+        xb = x_end if x_end is not None else xa
         total = sum(lay.knots)
         line = xa + np.linspace(0.0, 1.0, total)[:, None] * (xb - xa)
         lo, hi = opt.duration_bounds
@@ -269,8 +257,6 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
         zs = res.GetSolution(z)
         traj = _to_trajectory(sys, lay, zs)
         info = {"attempt": i}
-        if end_phase is not None:
-            info["end_phase"] = float(zs[-1])
         return CollocationResult(True, traj, float(res.get_optimal_cost()), name, last_status,
                                  time.perf_counter() - t_start, info)
     return CollocationResult(False, None, solver=used, status=last_status,

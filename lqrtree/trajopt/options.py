@@ -73,19 +73,6 @@ class CollocationOptions:
 
 
 @dataclass
-class PhaseEnd:
-    """An end anywhere on a curve: x_N = x*(tau) with the phase tau a decision variable in
-    [lo, hi] (a branch may end at any phase of a gait instead of at one point of it).
-
-    ``curve(tau)`` returns (x*(tau), dx*/dtau); the constraint's Jacobian is [I, -dx*/dtau]."""
-
-    curve: object
-    lo: float
-    hi: float
-    guess: float
-
-
-@dataclass
 class CollocationResult:
     success: bool
     trajectory: Trajectory | None
