@@ -4,18 +4,13 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 # the main job is the walker's tree; its build does not converge within 10 minutes on a 2-core
-# machine, so the demo caps it there (the tree so far is saved; report.json says converged: false)
-# and runs two worker processes (the machine has two cores).  Its funnels are fitted to the
-# controllers' rollouts and certified by them (--verifier simulation --goal-funnel fitted
-# --branch-funnel fitted): at the same success they hold five times the paper's S-shaped funnels'
-# share of the region (docs/walker.md, "The demo's funnels"); `make demo BUILD_ARGS="--time-limit
-# 600 --workers 2"` builds the paper's
+# machine, so the demo caps every build there (the tree so far is saved; report.json says
+# converged: false) and runs two worker processes (the machine has two cores).  The walker's
+# defaults are its fitted funnels (docs/walker.md); `make demo BUILD_ARGS="--time-limit 600
+# --workers 2 --funnels riccati"` builds the paper's S-shaped ones.  The fixed-point systems
+# converge in under a minute.
 SYSTEM ?= compass-gait
-ifeq ($(SYSTEM),compass-gait)
-BUILD_ARGS ?= --time-limit 600 --workers 2 --verifier simulation --goal-funnel fitted --branch-funnel fitted
-else
 BUILD_ARGS ?= --time-limit 600 --workers 2
-endif
 
 .PHONY: setup demo test test-slow clean
 

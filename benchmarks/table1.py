@@ -96,6 +96,8 @@ def main() -> None:
             try:
                 sys_ = get_system(system)
                 tree, rep = build(sys_, build_options(sys_, verifier=verifier, seed=a.seed, max_iter=max_iter,
+                                                           # Table I's cells are the paper's S-shaped funnels
+                                                           funnels="riccati" if sys_.hybrid else None,
                                                            time_limit_s=a.time_limit, workers=a.workers))
                 out = os.path.join("out", "table1", f"{system}_{verifier}")
                 os.makedirs(out, exist_ok=True)

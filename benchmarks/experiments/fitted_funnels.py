@@ -4,7 +4,7 @@ each variant of the fit's options, and the script prints, per variant, the mean 
 rows of its slice's volume in region units (the product of the half-axes; rows without a funnel
 count 0), the blocks certified and the time; then the same for the tree's own S-shaped levels.
 
-    .venv/bin/python benchmarks/fitted_funnels.py --tree out/cg300 [--branches 5] [--seed 3]
+    .venv/bin/python benchmarks/experiments/fitted_funnels.py --tree out/cg300 [--branches 5] [--seed 3]
 
 The tree is any walker tree (its branches are re-certified on the tree below them); the figures
 go to benchmarks/results/fitted_funnels.json.
@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.funnels.fitted import FittedOptions, fitted_funnel  # noqa: E402

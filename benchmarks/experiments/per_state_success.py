@@ -4,8 +4,8 @@ an earlier file does not, and, for a walker, how many of this run's successful r
 put the swing foot below the ground in front (the fall of 90751d2: legs passing with the stance
 leg past vertical, where Drake's witness strikes): run today's code first, then an older one.
 
-    .venv/bin/python benchmarks/per_state_success.py out/s600 --samples 300 --seed 0 --save a.npy
-    PYTHONPATH=<a worktree of an older commit> .venv/bin/python benchmarks/per_state_success.py \
+    .venv/bin/python benchmarks/experiments/per_state_success.py out/s600 --samples 300 --seed 0 --save a.npy
+    PYTHONPATH=<a worktree of an older commit> .venv/bin/python benchmarks/experiments/per_state_success.py \
         out/s600 --samples 300 --seed 0 --save b.npy --compare a.npy
 
 (docs/walker.md, "The demo's funnels, and the foot rule's share of the old successes".)

@@ -1,5 +1,5 @@
 """Would two ellipsoids per block certify more than one?  On random branches of a fitted walker
-tree (``--branch-funnel fitted``), per certified block: ``--per-block`` states at radii up to
+tree (``--funnels fitted``, the walker's default), per certified block: ``--per-block`` states at radii up to
 ``--radius`` region units about random rows, labelled by the fitted funnels' own verdicts
 (lqrtree.funnels.fitted.passes, on the tree below the branch); one half fits, the other counts.
 Printed: of the held-out states that walk, how many the certified ellipsoid holds, how many the
@@ -7,7 +7,7 @@ best single ellipsoid fitted to the other half holds (failures excluded at y / 1
 does) and how many failing states it holds with them, and the same for that ellipsoid and a
 second one fitted to the walking states the first misses.
 
-    .venv/bin/python benchmarks/ellipsoid_union.py --tree out/fitH600 [--branches 4] [--seed 1]
+    .venv/bin/python benchmarks/experiments/ellipsoid_union.py --tree out/fitH600 [--branches 4] [--seed 1]
 """
 import argparse
 import os
@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.funnels.fitted import FittedOptions, _ball, _blocks, passes  # noqa: E402

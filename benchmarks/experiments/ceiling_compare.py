@@ -5,7 +5,7 @@
 runs a tree's policy from the same states, with entry by simulation and with the nearest funnel,
 and prints the tree's success as a share of the ceiling.
 
-    .venv/bin/python benchmarks/ceiling_compare.py DIR [--ceiling benchmarks/results/ceiling.json]
+    .venv/bin/python benchmarks/experiments/ceiling_compare.py DIR [--ceiling benchmarks/results/ceiling.json]
 """
 import argparse
 import json
@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import RESULTS  # noqa: E402
 
 from lqrtree.evaluation import success, rollouts  # noqa: E402

@@ -7,7 +7,7 @@ row in region units (D-scaled Euclidean, scipy's cKDTree); and an entry table de
 time: entry by simulation's own choices for M other region states (their own stream), looked up
 by nearest neighbour in region units among the states it recovered.
 
-    .venv/bin/python benchmarks/entry_rules.py DIR [--samples 120] [--table 800]
+    .venv/bin/python benchmarks/experiments/entry_rules.py DIR [--samples 120] [--table 800]
 """
 import argparse
 import os
@@ -17,7 +17,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.closedloop.simulation import simulate  # noqa: E402

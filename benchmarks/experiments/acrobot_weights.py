@@ -1,6 +1,6 @@
 """The acrobot's LQR weights (docs/systems.md): what the goal's saturated LQR alone brings upright.
 
-    PYTHONPATH=. .venv/bin/python benchmarks/acrobot_weights.py
+    PYTHONPATH=. .venv/bin/python benchmarks/experiments/acrobot_weights.py
 
 For each (Q, R): 6 s rollouts (dt 5 ms) of u = sat(-K wrap(x - x_goal)) from 4000 states of the
 region and 4000 of the box +-0.5 rad, +-2 rad/s about upright; the share within 0.01 of upright.

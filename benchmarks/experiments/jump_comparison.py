@@ -5,14 +5,14 @@ walk of the cycle's TVLQR without noise (steps before a fall, of 100) and with s
 (falls out of 40 rollouts of 20 steps), and what one heel strike does to V: states at V = level a
 few grid steps before the impact, run through it at 1.4 kHz, V afterwards / level (median, max).
 
-    .venv/bin/python benchmarks/jump_comparison.py
+    .venv/bin/python benchmarks/experiments/jump_comparison.py
 """
 import os
 import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import git_rev, machine, write_json  # noqa: E402
 
 from lqrtree.funnels.geometry import ellipsoid_samples  # noqa: E402
