@@ -7,8 +7,8 @@ OUT ?= out
 # machine, so the demo caps every build there (the tree so far is saved; report.json says
 # converged: false) and runs two worker processes (the machine has two cores).  The walker's
 # defaults are its fitted funnels (docs/walker.md); `make demo BUILD_ARGS="--time-limit 600
-# --workers 2 --funnels riccati"` builds the paper's S-shaped ones.  The fixed-point systems
-# converge in under a minute.
+# --workers 2 --funnels riccati --verifier sampling"` builds the paper's S-shaped ones (Table I's
+# sampling cell).  The fixed-point systems converge in under a minute.
 SYSTEM ?= compass-gait
 BUILD_ARGS ?= --time-limit 600 --workers 2
 
