@@ -131,7 +131,7 @@ def plan(goal: Tree, x: np.ndarray, leads, time_limit: float, seed, restarts: in
         out.append({"lead": lead, "anchor": anchor, "strikes": strikes, "target": int(target),
                     "status": res.status, "solve_s": round(res.wall_time_s, 2),
                     "forward": bool(all(sys_.guard_active(g.x[-1]) for g in segs[:-1])),
-                    "sols": tvlqr(sys_, res.trajectory, links.S[target]) if res.success else None})
+                    "sols": tvlqr(sys_, res.trajectory, links.cost[target]) if res.success else None})
     return out
 
 

@@ -77,7 +77,7 @@ def main():
             except RuntimeError:
                 continue
             W, F = Y[~fit & ok], Y[~fit & ~ok]
-            Qc = D[:, None] * fl.S[b[0]] * D[None, :]
+            Qc = D[:, None] * fl.form[b[0]] * D[None, :]
             union_w = inside(Q1, W) | (inside(Q2, W) if Q2 is not None else False)
             union_f = inside(Q1, F) | (inside(Q2, F) if Q2 is not None else False)
             for k, v in [("walk", len(W)), ("fail", len(F)), ("certified", inside(Qc, W).sum()),

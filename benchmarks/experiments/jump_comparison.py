@@ -51,7 +51,7 @@ for jump in ("saltation", "reset"):
     pol(roll.t[-1], xe)
     i0, i1, a, x0 = pol.nominal(roll.t[-1] + pol.offset)
     d = xe - x0
-    ratio = np.einsum("bi,bij,bj->b", d, tree.flat().S[i0], d) / level
+    ratio = np.einsum("bi,bij,bj->b", d, tree.flat().form[i0], d) / level
     eig = np.linalg.eigvalsh(sol.S)
     row = {"jump": jump, "riccati_iterations": info["iterations"], "riccati_converged": info["converged"],
            "steps_without_noise": int(clean.impacts[0]), "fell_without_noise": bool(clean.fallen[0]),
