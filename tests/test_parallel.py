@@ -126,19 +126,19 @@ def test_a_windowed_build_does_not_depend_on_when_results_come_back(tmp_path, mo
 
 def test_a_falsifying_build_shares_its_rollouts_with_idle_workers_and_grows_the_same_tree(tmp_path, monkeypatch):
     # the cart-pole's falsification blocks: idle workers roll out a share of the held samples
-    # (planner.run.falsification_block's helpers); the tree is the one of the same window in process
+    # (planner.sampler.falsification_block's helpers); the tree is the one of the same window in process
     from lqrtree import planner
     from lqrtree.planner import build_options
     from lqrtree.planner import build
     from lqrtree.systems import get_system
     sys_ = get_system("cart-pole")
     opts = build_options(sys_, seed=3, max_iter=25, max_samples=120, falsify_block=16, workers=2)
-    helpers, block = [], planner.run.falsification_block
+    helpers, block = [], planner.sampler.falsification_block
 
     def spy(*args):
         helpers.append(args[5] if len(args) > 5 else 0)
         return block(*args)
-    monkeypatch.setattr(planner.run, "falsification_block", spy)
+    monkeypatch.setattr(planner.sampler, "falsification_block", spy)
     tree, rep = build(sys_, opts)
     assert rep.samples_inside > 0 and max(helpers) >= 1     # some blocks were shared
     monkeypatch.setattr(parallel, "make_executor", lambda *a, **k: Executor())

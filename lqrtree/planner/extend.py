@@ -90,9 +90,7 @@ def extend(sys: System, snap: Snapshot, x_s: np.ndarray, seed, opts: BuildOption
     x0, S, rho, rows = snap.x0, snap.form, snap.rho, snap.rows
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
-    d = sys.wrap(x_s - x0)
-    cost = np.einsum("ki,kij,kj->k", d, S, d)
-    j = int(np.argmin(cost))
+    j = snap.nearest(sys, x_s)
     target = x0[j]
     start = target + sys.wrap(x_s - target)
     t = time.perf_counter()

@@ -102,9 +102,7 @@ def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
     links = snap.links
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
-    d = sys.wrap(x_s - snap.x0)
-    ratio = np.einsum("ki,kij,kj->k", d, snap.form, d) / snap.rho
-    j = int(snap.rows[int(np.argmin(ratio))])
+    j = int(snap.rows[snap.nearest(sys, x_s, per_level=True)])
     t = time.perf_counter()
     res, target = plan_hybrid(sys, links, j, x_s, rng, opts, stop)
     tm["trajopt"] = time.perf_counter() - t

@@ -9,14 +9,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..evaluation import rollouts, success
 from ..goal import Goal
 from ..parallel import Shared
-from ..policy import BatchPolicy
-from ..stopping import NEVER, StopCondition, Stopped
+from ..stopping import NEVER, StopCondition
 from ..systems.base import System
 from ..tree import Tree
 from .branch import certificate, falsifies, to_goal
+from .sampler import Coverage, Sampler
 from .extend import ExtensionContext, goal_tree, run_extension
 from .options import BuildOptions
 from .report import BuildReport, BuildState, Extension, finish, report_from
@@ -46,27 +45,26 @@ class Entry:
 
 @dataclass
 class Run:
-    """A build under way: its tree, report, sampler and the run of consecutive covered-or-failed
-    samples (what :class:`BuildState` saves), (tree falsification) the drawn samples with their
-    rollouts' verdicts not yet used, and the entries drawn and not yet committed."""
+    """A build under way: its tree, report, sampler (:class:`~lqrtree.planner.sampler.Sampler`:
+    its random state and, with tree falsification, the drawn samples with their rollouts'
+    verdicts not yet used) and the run of consecutive covered-or-failed samples (what
+    :class:`BuildState` saves), its coverage check, and the entries drawn and not yet committed."""
 
     sys: System
     opts: BuildOptions
     tree: Tree
     rep: BuildReport
-    rng: np.random.Generator
+    sampler: Sampler
     streak: int
-    queue: deque
     t_start: float
     #: draws beyond the resumed checkpoint's last commit, to make again ([pieces, bound] each)
     replay: list = field(default_factory=list)
-    #: the policy that :meth:`_recovered` asks, kept while the tree's flat arrays are the same
-    entry_policy: object = None
     stop: StopCondition = NEVER
     pool: object = None                  #: the build's executor (falsification blocks share it)
 
     def __post_init__(self):
-        self.falsify = falsifies(self.sys, self.opts)
+        self.falsify = self.sampler.falsify
+        self.coverage = Coverage(self.opts.skip_covered, self.opts.skip_recovered, self.rep.time_breakdown_s)
         self.pending = deque()           #: entries drawn, not committed, in draw order
         self.drawn = self.rep.samples    #: samples drawn, committed or not
         self.bound = self.streak         #: the streak if every uncommitted sample failed
@@ -85,7 +83,7 @@ class Run:
         else:
             tree = goal_tree(sys, opts, np.random.default_rng([opts.seed, 2**31]))
         rep.time_breakdown_s["verify"] += time.perf_counter() - tv
-        return cls(sys, opts, tree, rep, np.random.default_rng(opts.seed), 0, deque(), t_start)
+        return cls(sys, opts, tree, rep, _sampler(sys, opts, np.random.default_rng(opts.seed)), 0, t_start)
 
     @classmethod
     def resumed(cls, sys: System, opts: BuildOptions, tree: Tree, state: BuildState,
@@ -93,10 +91,10 @@ class Run:
         rng = np.random.default_rng(opts.seed)
         rep = report_from(state.report)
         rng.bit_generator.state = state.rng_state
-        queue = deque((np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue)
+        queue = [(np.array(x, float), bool(h), bool(r)) for x, h, r in state.queue]
         t_start = time.perf_counter() if t_start is None else t_start
-        return cls(sys, opts, tree.copy(), rep, rng, state.streak, queue, t_start - rep.wall_time_s,
-                   replay=[list(r) for r in state.replay])
+        return cls(sys, opts, tree.copy(), rep, _sampler(sys, opts, rng, queue), state.streak,
+                   t_start - rep.wall_time_s, replay=[list(r) for r in state.replay])
 
     # ---- checkpoints --------------------------------------------------------------------------
     def committed_tree(self) -> Tree:
@@ -110,10 +108,7 @@ class Run:
         return tree
 
     def state(self) -> BuildState:
-        if self.pending:
-            rng_state, queue = self.pending[0].before
-        else:
-            rng_state, queue = self.rng.bit_generator.state, list(self.queue)
+        rng_state, queue = self.pending[0].before if self.pending else self.sampler.state()
         return BuildState(rng_state, self.streak, self.rep.to_json(),
                           [[x.tolist(), bool(h), bool(r)] for x, h, r in queue],
                           [[e.n_pieces, e.bound] for e in self.pending])
@@ -129,15 +124,14 @@ class Run:
         if not self.pending:
             return
         self.tree = self.committed_tree()
-        rng_state, queue = self.pending[0].before
-        self.rng.bit_generator.state = rng_state
-        self.queue = deque(queue)
+        self.sampler.restore(self.pending[0].before)
         self.pending.clear()
         self.drawn, self.bound = self.rep.samples, self.streak
         self.version += 1
 
     # ---- drawing ------------------------------------------------------------------------------
     def refill(self, tree: Tree) -> None:
+        """The sampler's next falsification block, against ``tree``."""
         t = time.perf_counter()
         # workers with no extension to run (the build's tail, where nearly every sample is
         # covered) roll out a share of the block; each loop's verdict is the same wherever it runs
@@ -149,20 +143,8 @@ class Run:
             if self._tree_snap is None or self._tree_snap[0] != (id(tree), self.version):
                 self._tree_snap = ((id(tree), self.version), Shared(tree))   # sent once per version
             shared = self._tree_snap[1]
-        self.queue.extend(falsification_block(tree, self.sys, self.rng, self.opts.falsify_block,
-                                              self.pool, idle, shared, self.stop))
+        self.sampler.refill(tree, self.pool, idle, shared, self.stop)
         self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
-
-    def _recovered(self, tree: Tree, x_s: np.ndarray) -> bool:
-        """Whether entry by simulation finds a chain of the tree that walks x_s into the goal."""
-        t = time.perf_counter()
-        pol = self.entry_policy
-        if pol is None or pol.fl is not tree.flat():
-            pol = self.entry_policy = BatchPolicy(tree, entry=True)
-        pol.reset(1)
-        found = bool(pol.chooser.choose(pol, x_s[None], 0.0)[1][0])
-        self.rep.time_breakdown_s["verify"] += time.perf_counter() - t
-        return found
 
     def _exclude(self, tree: Tree, x_s: np.ndarray) -> list:
         """Exclude x_s from the funnels that hold it; returns how to take that back."""
@@ -179,32 +161,20 @@ class Run:
         sample to connect, with its extension seed.  It ends before one once ``bound`` (the streak
         if every uncommitted sample failed) reaches MAXITER, or ``max_samples`` are drawn, or
         (tree falsification) the queue runs out."""
-        opts, rng = self.opts, self.rng
-        e = Entry((rng.bit_generator.state, list(self.queue)), len(tree.pieces), bound)
-        if self.falsify and not self.queue:
-            try:
-                self.refill(tree)
-            except Stopped:              # the block's draws are not made: the sampler as it was
-                self.rng.bit_generator.state, self.queue = e.before[0], deque(e.before[1])
-                raise
+        opts = self.opts
+        e = Entry(self.sampler.state(), len(tree.pieces), bound)
+        if self.sampler.empty:
+            self.refill(tree)
         while self.drawn < opts.max_samples:
-            if self.falsify:
-                if not self.queue:
-                    break
-                x_s, held, reached = self.queue.popleft()
-                self.drawn += 1
-                kind = "inside" if held and reached else None
-                if held and not reached:
-                    e.falsified = True
-                    e.undo = self._exclude(tree, x_s)
-            else:
-                x_s = self.sys.sample_states(self.sys.sample_region, rng)
-                self.drawn += 1
-                kind = None
-                if opts.skip_covered and tree.contains(x_s):
-                    kind = "inside"
-                elif opts.skip_recovered and self._recovered(tree, x_s):
-                    kind = "recovered"
+            drawn = self.sampler.draw()
+            if drawn is None:
+                break
+            x_s, held, reached = drawn
+            self.drawn += 1
+            kind = self.coverage(tree, x_s, held, reached)
+            if held and not reached:
+                e.falsified = True
+                e.undo = self._exclude(tree, x_s)
             if kind is None:
                 e.x_s, e.seed = x_s, [opts.seed, self.drawn]
                 break
@@ -299,28 +269,5 @@ class Run:
         self.bound = self.streak + sum(p.samples for p in self.pending)
 
 
-def reach(tree: Tree, X: np.ndarray) -> np.ndarray:
-    """Whether the tree's policy takes each state to the goal (one vectorised rollout, the
-    evaluation's horizon and success test; each loop's verdict is its own)."""
-    return success(tree, rollouts(tree, X))
-
-
-def falsification_block(tree: Tree, sys: System, rng: np.random.Generator, k: int, pool=None,
-                        helpers: int = 0, shared=None, stop: StopCondition = NEVER):
-    """k samples, whether a funnel holds each, and whether the tree's policy takes the held ones
-    to the goal (:func:`reach`); ``helpers`` idle workers of ``pool`` roll out a share of them
-    (``shared``: the tree as a :class:`lqrtree.parallel.Shared`); raises
-    :class:`~lqrtree.stopping.Stopped` when ``stop`` ends the wait for a helper's share."""
-    X = np.stack([sys.sample_states(sys.sample_region, rng) for _ in range(k)])
-    held = np.array([tree.contains(x) for x in X], dtype=bool)
-    reached = np.zeros(k, dtype=bool)
-    if held.any():
-        parts = np.array_split(X[held], helpers + 1) if helpers > 0 and held.sum() >= 8 else [X[held]]
-        handles = [pool.submit(reach, shared, P) for P in parts[1:]]
-        out = [reach(tree, parts[0])]
-        for h in handles:
-            if not pool.wait(h, stop):
-                raise Stopped("stopped while the falsification block's rollouts were out")
-            out.append(pool.result(h))
-        reached[held] = np.concatenate(out)
-    return list(zip(X, held, reached))
+def _sampler(sys: System, opts: BuildOptions, rng: np.random.Generator, queue=()) -> Sampler:
+    return Sampler(sys, rng, queue, falsifies(sys, opts), opts.falsify_block)

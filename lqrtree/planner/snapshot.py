@@ -43,6 +43,14 @@ class Snapshot:
     rows: np.ndarray
     links: TreeLinks | None = None
 
+    def nearest(self, system, x: np.ndarray, per_level: bool = False) -> int:
+        """The snapshot's row nearest ``x`` (an index into its rows): the least V = xbar' F xbar,
+        the paper's metric, or (``per_level``, walkers: their funnels differ in size by orders)
+        the least V / rho."""
+        d = system.wrap(x - self.x0)
+        v = np.einsum("ki,kij,kj->k", d, self.form, d)
+        return int(np.argmin(v / self.rho if per_level else v))
+
 
 def snapshot(tree: Tree, with_tree: bool = False) -> Snapshot:
     """What an extension needs of the tree (``with_tree``: and, for walkers, the tree itself, which
