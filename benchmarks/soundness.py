@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
 from lqrtree.control import lqr, tvlqr  # noqa: E402
-from lqrtree.planner import BuildOptions, goal_tree, verify_branch  # noqa: E402
+from lqrtree.planner import BuildOptions, certify_branch, goal_tree  # noqa: E402
 from lqrtree.plots import slice_polygons  # noqa: E402
 from lqrtree.systems import Pendulum  # noqa: E402
 from lqrtree.trajopt import collocate  # noqa: E402
@@ -55,8 +55,8 @@ while made < a.branches:
         try:
             # per branch: the tree-level falsification (the simulation verifier's default in a
             # build) has no funnel of its own before the tree's rollouts shrink it
-            rhos[v] = verify_branch(sys_, sol, rho_goal, BuildOptions(verifier=v, tree_falsification=False),
-                                    np.random.default_rng(made))
+            rhos[v] = certify_branch(sys_, [sol], rho_goal, BuildOptions(verifier=v, tree_falsification=False),
+                                     np.random.default_rng(made)).rhos[0]
         except Exception:
             rhos[v] = np.zeros(len(sol.t))
         stats[v]["time_s"].append(time.perf_counter() - t0)

@@ -6,6 +6,7 @@ import pytest
 
 from lqrtree import planner
 from lqrtree.evaluation import region_states, rollouts, success
+from lqrtree.funnels.certificate import Branch
 from lqrtree.funnels.fitted import FittedOptions, fitted_basin, fitted_funnel, passes
 from lqrtree.funnels.geometry import ellipsoid_samples, region_scale
 from lqrtree.funnels.rollout import succeeds
@@ -194,9 +195,10 @@ def test_a_block_whose_states_all_fail_has_no_funnel(walker, branch, monkeypatch
         return np.arange(len(X)) == 0 if len(calls) == 1 else np.zeros(len(X), bool)
 
     monkeypatch.setattr(fitted, "passes", nominal_only)
-    out, info = fitted_funnel(tree, ext.sols, ext.parent_row, np.random.default_rng(0),
-                              FittedOptions(train=8, confirm=6, rounds=1, shrinks=1))
-    assert out is None and info["nominal"] and info["certified"] == 0
+    cert = fitted_funnel(Branch(walker, ext.sols, 1.0, np.random.default_rng(0), tree=tree, target=ext.parent_row,
+                                fitted=FittedOptions(train=8, confirm=6, rounds=1, shrinks=1)))
+    assert cert.certifier == "fitted" and all(not r.any() for r in cert.rhos)
+    assert cert.stats.blocks > 0 and cert.stats.certified == 0          # the nominal passed
 
 
 def test_fitted_funnels_need_the_simulation_verifier(walker):
@@ -210,9 +212,9 @@ def test_fitted_funnels_need_the_simulation_verifier(walker):
 def fitted_goal(walker, walker_goal):
     """The gait's basin fitted to its controller's rollouts (8 blocks here, 32 by default: the
     test's minute)."""
-    form, rho, info = fitted_basin(walker, walker_goal, np.random.default_rng(0), FittedOptions(goal_blocks=8))
-    assert info["certified"] >= 6, info
-    return CycleGoal(walker_goal.funnel, rho, walker_goal.core, walker_goal.info, form=form)
+    cert = fitted_basin(walker, walker_goal, np.random.default_rng(0), FittedOptions(goal_blocks=8))
+    assert cert.stats.blocks == 8 and cert.stats.certified >= 6, cert.stats
+    return CycleGoal(walker_goal.funnel, cert.rhos[0], walker_goal.core, walker_goal.info, form=cert.forms[0])
 
 
 def test_a_fitted_basin_holds_far_more_of_the_region_than_the_basin(walker, walker_goal, fitted_goal):

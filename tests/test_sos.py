@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import pytest
 
-from lqrtree.funnels import sos, verifiers
+from lqrtree.funnels import sos
 from lqrtree.funnels.sos.sdp import Sdp
 from lqrtree.control import lqr, tvlqr
 from lqrtree.funnels.geometry import ellipsoid_samples
@@ -209,7 +209,7 @@ def test_planner_counts_a_failed_sos_branch(monkeypatch):
         calls.append(1)
         raise sos.SosFailure("no level certified (test)")
 
-    monkeypatch.setattr(verifiers, "sos_rho", boom)
+    monkeypatch.setattr(sos.funnel, "sos_rho", boom)
     # a sample the collocation connects (seeded): the branch reaches the verifier, which rejects it
     ext = extend(p, Snapshot(fl.x0, fl.form, fl.rho, np.arange(len(fl.rho))), np.array([2.6, 0.5]), 0, opts)
     assert not ext.success and calls

@@ -19,6 +19,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/, for common
 from common import git_rev, machine, write_json  # noqa: E402
 
+from lqrtree.funnels.certificate import Branch  # noqa: E402
 from lqrtree.funnels.fitted import FittedOptions, fitted_funnel  # noqa: E402
 from lqrtree.funnels.geometry import region_scale  # noqa: E402
 from lqrtree.tree import load  # noqa: E402
@@ -65,11 +66,11 @@ def main():
     for name, opt in VARIANTS.items():
         vols, cert, t0 = [], [], time.perf_counter()
         for nd, idx, target in branches:
-            res, info = fitted_funnel(tree, [tree.pieces[i].sol for i in idx], target,
-                                      np.random.default_rng(a.seed), opt)
-            cert.append(f"{info.get('certified', 0)}/{info.get('blocks', 0)}")
-            vols.append(0.0 if res is None else float(np.mean(
-                [slice_volume(D, F[k], r[k]) for F, r in zip(*res) for k in range(len(r))])))
+            c = fitted_funnel(Branch(tree.system, [tree.pieces[i].sol for i in idx], 1.0,
+                                     np.random.default_rng(a.seed), tree=tree, target=target, fitted=opt))
+            cert.append(f"{c.stats.certified}/{c.stats.blocks}")
+            vols.append(0.0 if not c.rhos[0][0] > 0 else float(np.mean(
+                [slice_volume(D, F[k], r[k]) for F, r in zip(c.forms, c.rhos) for k in range(len(r))])))
         dt = time.perf_counter() - t0
         ratio = float(np.mean(vols) / np.mean(own))
         print(f"  {name}: x1e4 {np.round(np.array(vols) * 1e4, 2).tolist()}, mean {np.mean(vols) * 1e4:.1f} "

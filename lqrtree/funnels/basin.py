@@ -10,6 +10,7 @@ from ..closedloop.tracking import Tracker
 from ..control import GridSolution
 from ..goal.cycle import CycleGoal
 from ..systems.base import System
+from .certificate import Certificate, Stats
 from .geometry import boundary_points, ellipsoid_samples, region_scale, unit_directions
 
 
@@ -67,9 +68,9 @@ def basin_trials(sys: System, basin: GridSolution, levels: np.ndarray, core: tup
 
 def cycle_basin(sys: System, basin: GridSolution, core: tuple[np.ndarray, float],
                 rng: np.random.Generator, c_max: float = 0.02, periods: int = 10, stride: int = 6,
-                max_rounds: int = 16, shrink: float = 0.8) -> tuple[np.ndarray, dict]:
-    """The basin's level rho(t), phase by phase: one round of states at levels spread over
-    (0, c_max] at every ``stride``-th grid time, each such time's level set just below its
+                max_rounds: int = 16, shrink: float = 0.8) -> Certificate:
+    """The basin's certificate, its level rho(t) phase by phase: one round of states at levels
+    spread over (0, c_max] at every ``stride``-th grid time, each such time's level set just below its
     smallest failing state, then rounds on the boundary and inside until two in a row have no
     failure (a failure lowers its phase's level below it).  Between the tested times rho is the
     smaller of its two neighbours'.  Falsification by rollouts (Reist & Tedrake's idea, for the
@@ -95,11 +96,11 @@ def cycle_basin(sys: System, basin: GridSolution, core: tuple[np.ndarray, float]
 
     k0, V0, ok = basin_trials(sys, basin, spread(level), core, rng, periods, stride, uniform_levels=True)
     lower(k0, V0, ok)
-    rounds = [{"states": int(len(ok)), "failed": int((~ok).sum()), "spread": True}]
+    rounds = [(len(ok), int((~ok).sum()))]
     clean = 0
     while clean < 2 and len(rounds) < max_rounds:
         k0, V0, ok = basin_trials(sys, basin, spread(level), core, rng, periods, stride)
-        rounds.append({"states": int(len(ok)), "failed": int((~ok).sum())})
+        rounds.append((len(ok), int((~ok).sum())))
         if ok.all():
             clean += 1
         else:
@@ -109,5 +110,6 @@ def cycle_basin(sys: System, basin: GridSolution, core: tuple[np.ndarray, float]
     if clean < 2:
         raise RuntimeError(f"the cycle's basin did not settle in {max_rounds} rounds "
                            f"(levels {rho.min():.3g} to {rho.max():.3g}; {rounds})")
-    return rho, {"level": float(rho.min()), "level_max": float(rho.max()), "verifier": "rollouts into the core",
-                 "periods": periods, "shape": "region margins", "rounds": rounds}
+    states, failed = np.sum(rounds, axis=0)
+    return Certificate("rollouts into the core", [rho], stats=Stats(int(states), int(failed), len(rounds)),
+                       periods=periods)

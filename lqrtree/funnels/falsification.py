@@ -8,7 +8,9 @@ from ..control import GridSolution
 from ..integrate import rk4_step
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
+from .certificate import Branch, Certificate
 from .geometry import ellipsoid_samples
+from .hybrid import through_strikes
 from .options import VerifierOptions
 
 
@@ -111,3 +113,17 @@ def end_set_hits(sys: System, sol: GridSolution, rho: np.ndarray, rho_final: flo
     end = _rollout_branch(sys, sol, X, k0)[:, -1]
     d = sys.wrap(end - sol.x0[-1])
     return np.einsum("bi,ij,bj->b", d, sol.S[-1], d) <= rho_final * (1 + 1e-6)
+
+
+def simulation_certificate(branch: Branch) -> Certificate:
+    """The ``simulation`` certifier's levels: :func:`simulation_rho` on each piece, through a strike
+    by the rollouts through the real strike (:func:`lqrtree.funnels.hybrid.through_strikes`)."""
+    return through_strikes(branch, "simulation", simulation_rho)
+
+
+def falsified_later(branch: Branch) -> Certificate:
+    """Reist & Tedrake's falsification by the tree: the large level ``sim_rho_init`` ending in the
+    end set, falsified later by the samples it holds, run under the whole tree."""
+    rhos = [np.full(len(s.t), branch.options.sim_rho_init) for s in branch.sols]
+    rhos[-1][-1] = branch.rho_end
+    return Certificate("simulation by the tree", rhos)

@@ -20,53 +20,23 @@ arXiv 2306.02832), ln(T/beta)/certify over the T tests a block may take; the dra
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from ..closedloop.chain import Chain, Piece
 from ..closedloop.simulation import simulate
 from ..closedloop.tracking import Tracker
+from .certificate import Branch, Certificate, Stats
 from .geometry import boundary_points, ellipsoid_samples, region_scale
 from .levelset import fit_level
+from .options import FittedOptions
 from .rollout import succeeds
 
 #: the periods past a row's time to go after which a loop in a set the goal promises is judged by it
 BASIN_AFTER_PERIODS = 3.0
 #: how long past the latest nominal hand-over a branch's test loops are looked at on the chain below
 HANDOVER_SLACK_S = 0.05
-
-
-@dataclass
-class FittedOptions:
-    """The blocks and the test states of :func:`fitted_funnel`."""
-
-    #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
-    blocks: int = 4
-    #: blocks of the gait's rows for its fitted basin (:func:`fitted_basin`), and their reach
-    #: (64: 0.041 of 1000 region states in the basin against 0.032 with 32, 0.039 with 96 and
-    #: 0.042 with 128 for 1.8 times 64's time; docs/walker.md)
-    goal_blocks: int = 64
-    goal_radius: float = 2.5
-    #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
-    train: int = 144
-    #: fresh states per block and round that must all pass
-    confirm: int = 48
-    #: then, once a block passes, fresh states that must all pass for its certificate (a third
-    #: inside, the rest on its boundary); a failure sends the block back to the rounds
-    certify: int = 144
-    #: refits with the counterexamples found, then shrinks of the block's radius by ``shrink``
-    rounds: int = 4
-    shrinks: int = 6
-    shrink: float = 1.3
-    #: the largest half-axis of a block's ellipsoid [region units], and the training draws' reach
-    radius: float = 1.5
-    r_min: float = 0.02
-    #: a counterexample y found by a test excludes y / margin from the next fit (a failure's
-    #: neighbourhood fails too; the fit alone would put its boundary just past y)
-    margin: float = 1.4
-    #: the tests' passing states join the next fit's training states (they pull its boundary out)
-    keep_passing: bool = True
 
 
 def _blocks(fl, pieces: range, k: int) -> list[np.ndarray]:
@@ -198,8 +168,9 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
     """The engine of the fitted funnels: on each block of flat rows of ``sub`` (inside its
     ``pieces``) an ellipsoid in region units, trained, fitted, tested and certified by ``judge``
     (module docstring).  ``base``: each piece's form where no block is certified.  Returns (forms
-    per piece, certified per block, info); with ``first_alone`` the first block is certified
-    before the others, which are not tried when it fails.  ``judge(sub, X, rows)``: whether each
+    per piece, certified per block, what the tests saw: :class:`~lqrtree.funnels.certificate.Stats`);
+    with ``first_alone`` the first block is certified before the others, which are not tried when
+    it fails.  ``judge(sub, X, rows)``: whether each
     state passes (default :func:`passes`)."""
     judge = judge or passes
     sys = sub.system
@@ -210,7 +181,7 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
     Q = [None] * B
     good, bad = [None] * B, [None] * B
     certified = np.zeros(B, bool)
-    info = {"failed": 0}
+    seen = {"states": 0, "failed": 0, "rounds": 0, "solver_failures": 0}
 
     def forms_of(only_certified: bool):
         """Per piece, each row's form: its block's fit in x's units (``base`` where none)."""
@@ -236,6 +207,7 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
         rows = np.concatenate(rows_per_block)
         X = fl.x0[rows] + D * np.concatenate(Y_per_block)
         ok, adm = judge(sub, X, rows), sys.admissible(X)
+        seen["states"] += len(X)
         cut = np.cumsum([len(y) for y in Y_per_block])[:-1]
         return np.split(ok, cut), np.split(adm, cut)
 
@@ -255,7 +227,7 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
                     try:
                         Q[b] = fit_level(good[b], np.ones(len(good[b])), bad[b], opt.radius, 2).Q
                     except RuntimeError:       # the solver's numerical failure: shrink what was fitted
-                        info["sdp_failures"] = info.get("sdp_failures", 0) + 1
+                        seen["solver_failures"] += 1
                         refit = False
                 if not refit:
                     if Q[b] is None:
@@ -265,6 +237,7 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
             todo = np.nonzero(~done)[0]
             if not len(todo):
                 break
+            seen["rounds"] += 1
             install()
             for k in (opt.confirm, opt.certify):       # the round's test, then the certificate's
                 nb = k - k // 3
@@ -278,7 +251,7 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
                     if o.all():
                         passed.append(b)
                         continue
-                    info["failed"] += int((~o).sum())
+                    seen["failed"] += int((~o).sum())
                     bad[b] = np.concatenate([bad[b], y[~o & a] / opt.margin])
                 todo = np.array(passed, dtype=int)
                 if not len(todo):
@@ -295,44 +268,42 @@ def fit_blocks(sub, pieces: range, blocks: list[np.ndarray], base: list[np.ndarr
     for p, F in zip(pieces, forms):     # what is installed is what was certified
         sub.pieces[p].form = F
     sub.changed()
-    info.update(blocks=B, certified=int(certified.sum()))
-    return forms, certified, info
+    return forms, certified, Stats(blocks=B, certified=int(certified.sum()), **seen)
 
 
-def fitted_funnel(tree, sols, target: int, rng: np.random.Generator,
-                  options: FittedOptions | None = None):
-    """The branch ``sols`` (TVLQR pieces ending at flat row ``target`` of ``tree``): (forms, rhos)
-    per piece (rho 1 on the rows of a certified block, 0 elsewhere), or None when the nominal
-    itself fails or the first block (the sample's own) is not certified; and what the test saw."""
-    opt = options or FittedOptions()
-    sub, t_row = tree.down_from(target)
+def fitted_funnel(branch: Branch) -> Certificate:
+    """The fitted funnels of ``branch`` (TVLQR pieces ending at flat row ``branch.target`` of
+    ``branch.tree``): per piece the forms, level 1 on the rows of a certified block and 0 elsewhere;
+    0 everywhere when the nominal itself fails (``stats.blocks`` 0) or the first block, the
+    sample's own, is not certified."""
+    if branch.tree is None:
+        raise ValueError("fitted funnels need the tree: snapshot(tree, with_tree=True)")
+    opt, rng, sols = branch.fitted, branch.rng, branch.sols
+    sub, t_row = branch.tree.down_from(branch.target)
     first_piece = len(sub.pieces)
     sub.add_node(list(sols), [np.ones(len(s.t)) for s in sols], t_row, impacts=[True] * (len(sols) - 1))
     fl = sub.flat()
     first = int(fl.offsets[first_piece])
-    info = {"nominal": bool(passes(sub, fl.x0[first][None], np.array([first]))[0])}
-    if not info["nominal"]:
-        return None, info
+    name = "fitted"
+    if not passes(sub, fl.x0[first][None], np.array([first]))[0]:
+        return Certificate(name, [np.zeros(len(s.t)) for s in sols], stats=Stats(states=1, failed=1))
     pieces = range(first_piece, len(sub.pieces))
     blocks = _blocks(fl, pieces, opt.blocks)
-    forms, certified, finfo = fit_blocks(sub, pieces, blocks, [s.sol.S for s in sub.pieces[first_piece:]], rng, opt,
+    forms, certified, stats = fit_blocks(sub, pieces, blocks, [s.sol.S for s in sub.pieces[first_piece:]], rng, opt,
                                          judge=lambda c, X, r: passes(c, X, r, branch_from=first_piece))
-    info.update(finfo)
-    if not certified[0]:
-        return None, info
     level = np.zeros(len(fl.t))
-    for b in np.nonzero(certified)[0]:
+    for b in np.nonzero(certified)[0] if certified[0] else []:
         level[blocks[b]] = 1.0
-    return (forms, [level[fl.offsets[p]:fl.offsets[p + 1]] for p in pieces]), info
+    return Certificate(name, [level[fl.offsets[p]:fl.offsets[p + 1]] for p in pieces], forms, stats)
 
 
-def fitted_basin(system, goal, rng: np.random.Generator, options: FittedOptions | None = None):
+def fitted_basin(system, goal, rng: np.random.Generator, options: FittedOptions | None = None) -> Certificate:
     """A cycle goal's basin fitted to the gait controller's rollouts (``--goal-funnel fitted``):
     on ``goal_blocks`` blocks of the gait's rows, the same fit, tests and certificate as a
     branch's, each test state entered on its row of the gait and judged by :func:`passes` with
     the goal's own basin (its certificate promises the core).  Where a block is not certified the
-    form is the basin's own, divided by its level.  Returns (form on the gait's rows, level 1 on
-    every row, info)."""
+    form is the basin's own, divided by its level.  The certificate: the form on the gait's rows,
+    level 1 on every row."""
     opt = options or FittedOptions()
     opt = replace(opt, radius=opt.goal_radius)
     sol, rho = goal.funnel, np.asarray(goal.rho, float)
@@ -340,6 +311,5 @@ def fitted_basin(system, goal, rng: np.random.Generator, options: FittedOptions 
     chain = Chain(system, [Piece(sol, np.ones(len(rho)), 0, next_piece=0, next_index=0, impact=True,
                                  form=base.copy())], goal)
     blocks = _blocks(chain.flat(), range(1), opt.goal_blocks)
-    forms, certified, info = fit_blocks(chain, range(1), blocks, [base], rng, opt, first_alone=False)
-    info.update(verifier="rollouts into the basin (lqrtree.funnels.fitted)", blocks_certified=int(certified.sum()))
-    return forms[0], np.ones(len(rho)), info
+    forms, _, stats = fit_blocks(chain, range(1), blocks, [base], rng, opt, first_alone=False)
+    return Certificate("rollouts into the basin (lqrtree.funnels.fitted)", [np.ones(len(rho))], forms, stats)

@@ -1,5 +1,7 @@
 """Funnels through an impact (hybrid systems): the pre-impact piece's level is the largest whose
-funnel, run through the real strike, lands in the post-impact one."""
+funnel, run through the real strike, lands in the post-impact one (:func:`hybrid_rho`); a branch's
+levels piece by piece backwards through its strikes (:func:`through_strikes`), the composition the
+level certifiers use."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,10 +11,9 @@ from ..closedloop.tracking import Tracker
 from ..control import GridSolution
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
+from .certificate import Branch, Certificate, Stats
 from .geometry import boundary_points, ellipsoid_samples, unit_directions
 from .options import VerifierOptions
-from .sampling import sampling_rho
-from .sos.jump import sos_jump_bound
 
 
 def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution, rhoB: np.ndarray,
@@ -59,39 +60,19 @@ def impact_window_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolu
     return True
 
 
-def sos_jump_ok(sys: System, A: GridSolution, rhoA: np.ndarray, B: GridSolution, rhoB: np.ndarray,
-                opt: VerifierOptions) -> bool:
-    """The ``sos`` verifier's jump condition: every slice of A's last ``impact_window`` that meets
-    the guard maps, through the reset's Taylor polynomial, into B's funnel at its start (where the
-    policy restarts its clock at a strike, early or late), certified by one SDP per slice
-    (:func:`lqrtree.funnels.sos.jump.sos_jump_bound`)."""
-    G = len(A.t)
-    w = max(2, int(round(opt.impact_window * (G - 1))))
-    for k in range(G - 1 - w, G):
-        if rhoA[k] <= 0:
-            return False
-        if sos_jump_bound(sys, A.x0[k], A.S[k], float(rhoA[k]), B.x0[0], B.S[0], opt) > rhoB[0]:
-            return False
-    return True
-
-
 def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray | None,
                opt: VerifierOptions, rng: np.random.Generator, c_range: tuple[float, float],
-               piece_rho=None, jump_ok=None, stop: StopCondition = NEVER) -> np.ndarray:
+               piece_rho, jump_ok=None, stop: StopCondition = NEVER) -> np.ndarray:
     """rho on the pre-impact piece A: the largest end level c (bisection in log c) whose funnel,
-    found backwards within the mode by ``piece_rho(A, c)`` (default: the sampling conditions;
-    the planner passes the build's verifier), passes the impact check into B's funnel.
+    found backwards within the mode by ``piece_rho(A, c)`` (the certifier's level), passes the
+    impact check into B's funnel.
     ``rhoB=None`` means a limit cycle (B is A and its funnel is the one being sized).
-    ``jump_ok(sys, A, rhoA, B, rhoB, opt)``: the verifier's own jump condition, checked first
-    (:meth:`lqrtree.funnels.verifiers.Verifier.jump_ok`; the ``sos`` verifier's is
-    :func:`sos_jump_ok`); the rollouts through the real strike then guard what it does not cover
-    (strikes later than the nominal's).
+    ``jump_ok(sys, A, rhoA, B, rhoB, opt)``: the certifier's own jump condition, checked first
+    (the ``sos`` certifier's: :func:`lqrtree.funnels.sos.jump.sos_jump_ok`); the rollouts through
+    the real strike then guard what it does not cover (strikes later than the nominal's).
     Raises :class:`lqrtree.stopping.Stopped` between levels once ``stop`` holds."""
     lo, hi = np.log(c_range[0]), np.log(c_range[1])
     best = None
-    if piece_rho is None:
-        def piece_rho(sol, c):
-            return sampling_rho(sys, sol, c, opt, rng, stop)
 
     def ok(c):
         stop.check()
@@ -121,3 +102,24 @@ def hybrid_rho(sys: System, A: GridSolution, B: GridSolution, rhoB: np.ndarray |
             raise RuntimeError("no funnel level passes the impact check")
         best = r
     return best
+
+
+def through_strikes(branch: Branch, certifier: str, piece_rho, jump_ok=None) -> Certificate:
+    """The levels of ``branch``'s pieces: the last one's by ``piece_rho(sys, sol, c, opt, rng,
+    stop)`` into the end set, each earlier one's by :func:`hybrid_rho` through its strike into the
+    next (``jump_ok`` as there); 0 on the pieces before one whose funnel is empty."""
+    sys, vo, sols, rng, stop = branch.system, branch.options, branch.sols, branch.rng, branch.stop
+    tried = []
+
+    def piece(sol, c):
+        tried.append(c)
+        return piece_rho(sys, sol, c, vo, rng, stop)
+
+    rhos = [np.zeros(len(s.t)) for s in sols]
+    rhos[-1] = piece(sols[-1], branch.rho_end)
+    for i in range(len(sols) - 2, -1, -1):
+        if not rhos[i + 1][0] > vo.rho_floor:
+            break
+        rhos[i] = hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
+                             (vo.rho_floor, 1e3 * float(rhos[i + 1][0])), piece_rho=piece, jump_ok=jump_ok, stop=stop)
+    return Certificate(certifier, rhos, stats=Stats(rounds=len(tried)))

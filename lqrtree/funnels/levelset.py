@@ -1,6 +1,5 @@
 """Star-shaped level sets fitted to sampled points by semidefinite programs: the form of a set that
-holds the points a closed loop recovers and none that it does not (:func:`fit_level`), and of a
-set that a sampled map takes into a smaller copy of itself (:func:`fit_invariant_set`)."""
+holds the points a closed loop recovers and none that it does not (:func:`fit_level`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,10 +13,6 @@ def quad_rows(P: np.ndarray) -> np.ndarray:
     p = P.shape[1]
     iu, ju = np.triu_indices(p)
     return P[:, iu] * P[:, ju] * np.where(iu == ju, 1.0, 2.0)
-
-
-def values(M: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    return np.einsum("bi,ij,bj->b", xi, M, xi)
 
 
 # ---- level sets of degree 4: V(xi) = phi(xi)' Q phi(xi), phi = (xi, the degree-2 monomials) ----
@@ -80,20 +75,13 @@ class LevelSet:
         return self.radius(d)[:, None] * np.atleast_2d(d)
 
 
-def fit_level(good, wgood, bad, radius, degree, reweights=3, solver=None, bad_level: float = 1.05,
-               shape=None) -> LevelSet:
+def fit_level(good, wgood, bad, radius, degree, reweights=3, solver=None, bad_level: float = 1.05) -> LevelSet:
     """The level set {V <= 1}, V = phi' Q phi (phi: :meth:`LevelSet.features`), that holds no bad
     point (V(b) >= ``bad_level``: a counterexample found on the boundary moves it inward), reaches
     no farther than ``radius`` (Q >= diag(I / radius^2, 0)) and holds as many good points as it
     can: min sum_i w_i V(g_i) / sum w, one SDP per round, the weights w_i / max(V_i, 0.2) of the
-    last round (the usual log-heuristic: towards counting the points inside).  A fixed ``shape``
-    (degree 2) is only scaled: the largest set of that shape without a bad point."""
+    last round (the usual log-heuristic: towards counting the points inside)."""
     p = good.shape[1] if len(good) else bad.shape[1]
-    if shape is not None:
-        a = 1 / (radius ** 2 * np.min(np.linalg.eigvalsh(shape)))
-        if len(bad):
-            a = max(a, bad_level / np.min(values(shape, bad)))
-        return LevelSet(a * shape, 2)
     solver = solver or ClarabelSolver()
     if not (np.isfinite(good).all() and np.isfinite(bad).all()):
         raise ValueError("fit_level: the good and bad points must be finite")
@@ -124,54 +112,3 @@ def fit_level(good, wgood, bad, radius, degree, reweights=3, solver=None, bad_le
         if len(good):
             w = wgood / np.maximum(np.einsum("bi,ij,bj->b", F_good, Q, F_good), 0.2)
     return LevelSet(Q, degree)
-
-
-def fit_invariant_set(points, images, bad, weights, lam: float = 0.8, radius: float = 3.0, degree: int = 2,
-                      rounds: int = 30, reweights: int = 3, shape=None, log=None) -> tuple[LevelSet, dict]:
-    """A :class:`LevelSet` E that a map takes into lam E, from sampled pairs (points, images; an
-    image NaN where the map failed): the set holds no ``bad`` point and as much of the weighted
-    points as it can (:func:`_fit_level`); then, round by round, every point inside E whose image
-    is not in lam E (:func:`in_scaled`: |image| <= lam^(1/2) r*(its direction); for an ellipsoid
-    V(image) <= lam) becomes bad for good, until none is: the final E keeps the implication
-    xi in E => P(xi) in lam E on every pair."""
-    bad = bad | ~np.all(np.isfinite(images), axis=1)
-    record = []
-    ls = None
-    fin = np.all(np.isfinite(images), axis=1)
-    for rnd in range(rounds):
-        good = ~bad
-        ls = fit_level(points[good], weights[good], points[bad], radius, degree, reweights, shape=shape)
-        inside = ls.contains(points)
-        img_in = np.zeros(len(points), bool)
-        r = np.linalg.norm(images[fin], axis=1)
-        d = images[fin] / np.maximum(r, 1e-300)[:, None]
-        img_in[fin] = r <= np.sqrt(lam) * ls.radius(d)
-        add = inside & ~bad & ~img_in
-        record.append({"round": rnd, "inside": int(inside.sum()), "new_bad": int(add.sum())})
-        if log:
-            log(record[-1])
-        if not add.any():
-            break
-        bad |= add
-    return ls, {"rounds": record, "consistent": record[-1]["new_bad"] == 0}
-
-
-def sample_set(ls: LevelSet, rng: np.random.Generator, n_boundary: int, n_interior: int) -> np.ndarray:
-    """i.i.d. points of a star-shaped :class:`LevelSet`: directions uniform on the sphere, on the
-    boundary r*(d) d (n_boundary) and inside at r*(d) U^(1/p) d (n_interior)."""
-    p = ls.Q.shape[0] if ls.degree == 2 else int(round((-3 + np.sqrt(9 + 8 * ls.Q.shape[0])) / 2))
-    d = rng.standard_normal((n_boundary + n_interior, p))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    r = ls.radius(d)
-    scale = np.concatenate([np.ones(n_boundary), rng.uniform(size=n_interior) ** (1 / p)])
-    return (r * scale)[:, None] * d
-
-
-def in_scaled(ls: LevelSet, xi: np.ndarray, lam: float) -> np.ndarray:
-    """xi inside lam E: |xi| <= lam^(1/2) r*(xi / |xi|) (for an ellipsoid, V(xi) <= lam)."""
-    xi = np.atleast_2d(xi)
-    fin = np.all(np.isfinite(xi), axis=1)
-    out = np.zeros(len(xi), bool)
-    r = np.linalg.norm(xi[fin], axis=1)
-    out[fin] = r <= np.sqrt(lam) * ls.radius(xi[fin] / np.maximum(r, 1e-300)[:, None])
-    return out

@@ -1,4 +1,4 @@
-"""The verifiers' options (documented defaults), checked where they are made."""
+"""The certifiers' options (documented defaults), checked where they are made."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
@@ -72,3 +72,36 @@ class VerifierOptions:
         if unknown:
             raise ValueError(f"unknown verifier option(s) {', '.join(unknown)}")
         return cls(**d)
+
+
+@dataclass
+class FittedOptions:
+    """The blocks and the test states of fitted funnels (:mod:`lqrtree.funnels.fitted`)."""
+
+    #: blocks of rows per piece, each with its own form (K >= 4 per step: the issue's sections)
+    blocks: int = 4
+    #: blocks of the gait's rows for its fitted basin (:func:`lqrtree.funnels.fitted.fitted_basin`),
+    #: and their reach
+    #: (64: 0.041 of 1000 region states in the basin against 0.032 with 32, 0.039 with 96 and
+    #: 0.042 with 128 for 1.8 times 64's time; docs/walker.md)
+    goal_blocks: int = 64
+    goal_radius: float = 2.5
+    #: training states per block, at radii in [r_min, radius] (region units; :func:`_ball`)
+    train: int = 144
+    #: fresh states per block and round that must all pass
+    confirm: int = 48
+    #: then, once a block passes, fresh states that must all pass for its certificate (a third
+    #: inside, the rest on its boundary); a failure sends the block back to the rounds
+    certify: int = 144
+    #: refits with the counterexamples found, then shrinks of the block's radius by ``shrink``
+    rounds: int = 4
+    shrinks: int = 6
+    shrink: float = 1.3
+    #: the largest half-axis of a block's ellipsoid [region units], and the training draws' reach
+    radius: float = 1.5
+    r_min: float = 0.02
+    #: a counterexample y found by a test excludes y / margin from the next fit (a failure's
+    #: neighbourhood fails too; the fit alone would put its boundary just past y)
+    margin: float = 1.4
+    #: the tests' passing states join the next fit's training states (they pull its boundary out)
+    keep_passing: bool = True

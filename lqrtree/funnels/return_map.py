@@ -9,6 +9,7 @@ from ..closedloop.chain import Chain
 from ..closedloop.tracking import Tracker
 from ..control import GridSolution
 from ..systems.base import System
+from .certificate import Certificate, Stats
 from .geometry import boundary_points, ellipsoid_samples, unit_directions
 from .sos.jump import sos_jump_bound
 
@@ -58,20 +59,22 @@ def return_map_ok(sys: System, sol: GridSolution, c: float, opts, rng: np.random
 
 
 def cycle_funnel(sys: System, sol: GridSolution, opts, rng: np.random.Generator,
-                 levels: tuple[float, ...] = (0.1, 0.05, 0.025, 0.012, 0.006)) -> tuple[np.ndarray, dict]:
-    """rho^l of the limit cycle on the funnel shape ``sol.S`` (see :func:`cycle_shape`): the
-    largest of ``levels`` whose constant funnel :func:`return_map_ok` certifies on two independent
-    draws of states.  A scan, not a bisection: below ~5e-3 the 1 kHz hold's own error after a step
-    is no longer small against the level, so passing is not monotone in the level."""
-    tried = []
+                 levels: tuple[float, ...] = (0.1, 0.05, 0.025, 0.012, 0.006)) -> Certificate:
+    """The core's certificate, rho^l of the limit cycle on the funnel shape ``sol.S`` (see
+    :func:`lqrtree.goal.riccati.cycle_shape`): the largest of ``levels`` whose constant funnel
+    :func:`return_map_ok` certifies on two independent draws of states.  A scan, not a bisection:
+    below ~5e-3 the 1 kHz hold's own error after a step is no longer small against the level, so
+    passing is not monotone in the level."""
+    seen = np.zeros(3, int)                 # states, failed, draws
     for c in levels:
-        ok, info = return_map_ok(sys, sol, c, opts, rng)
-        if ok:
+        for _ in range(2):
             ok, info = return_map_ok(sys, sol, c, opts, rng)
-        tried.append({"level": c, "passed": bool(ok), **info})
+            seen += (info["states"], info["failed"], 1)
+            if not ok:
+                break
         if ok:
-            return np.full(len(sol.t), c), {"level": c, "verifier": "return-map sampling",
-                                             "method": "largest passing level of a scan", "tried": tried}
+            return Certificate("return-map sampling", [np.full(len(sol.t), c)],
+                               stats=Stats(states=int(seen[0]), failed=int(seen[1]), rounds=int(seen[2])))
     raise RuntimeError(f"the cycle's funnel fails its return-map check at every level down to {levels[-1]:g}")
 
 
@@ -127,33 +130,31 @@ def return_map_taylor(sys: System, sol: GridSolution, eps: float = 1e-4):
     return P0, J, 0.5 * (H + np.swapaxes(H, 1, 2))
 
 
-def sos_return_map_level(sys: System, sol: GridSolution, S0: np.ndarray, c_max: float, opts,
-                         steps: int = 8) -> tuple[float, dict]:
-    """The largest level c <= c_max at which sums of squares certify that the cycle's return map
-    (:func:`return_map_taylor`: flow, strike and reset, its degree-2 Taylor polynomial) maps the
-    post-impact slice {V_0 <= c} on the guard into itself (:func:`lqrtree.sos.sos_jump_bound`),
-    by bisection in log c; 0 when not even c_max / 1000 is certified."""
+def sos_return_map_level(sys: System, sol: GridSolution, S0: np.ndarray, sampled: Certificate, opts,
+             steps: int = 8) -> Certificate:
+    """The ``sos`` certifier's own certificate of the core: the largest level c at most
+    ``sampled``'s (the return-map sampling's) at which sums of squares certify that the cycle's
+    return map (:func:`return_map_taylor`: flow, strike and reset, its degree-2 Taylor polynomial)
+    maps the post-impact slice {V_0 <= c} on the guard into itself
+    (:func:`lqrtree.funnels.sos.jump.sos_jump_bound`, one SDP per level), by bisection in log c;
+    RuntimeError when not even a thousandth of the sampled level is certified."""
+    c_max = sampled.level
     taylor = return_map_taylor(sys, sol)
     x = sol.x0[0]
 
     def ratio(c):
         return sos_jump_bound(sys, x, S0, c, x, S0, opts, taylor=taylor) / c
 
-    tried = [(c_max, ratio(c_max))]
-    if tried[-1][1] > 1:
+    tried = [ratio(c_max)]
+    if tried[-1] > 1:
         lo, hi = np.log(c_max * 1e-3), np.log(c_max)
-        if ratio(np.exp(lo)) > 1:
-            lo = -np.inf
-        else:
-            for _ in range(steps):
-                mid = 0.5 * (lo + hi)
-                tried.append((float(np.exp(mid)), ratio(np.exp(mid))))
-                lo, hi = (mid, hi) if tried[-1][1] <= 1 else (lo, mid)
-        c = float(np.exp(lo))
-    else:
-        c = float(c_max)
-    return c, {"level": c, "verifier": "sos (return map)", "floquet_moduli":
-               np.sort(np.abs(np.linalg.eigvals(taylor[1])))[::-1].tolist(),
-               "gamma_over_c": [{"level": float(a), "ratio": float(b)} for a, b in tried],
-               "method": "the post-impact slice on the guard through the degree-2 Taylor polynomial "
-                         "of the continuous closed loop's return map, one SDP per level"}
+        tried.append(ratio(np.exp(lo)))
+        if tried[-1] > 1:
+            raise RuntimeError("SoS certifies no level of the cycle's return map")
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            tried.append(ratio(np.exp(mid)))
+            lo, hi = (mid, hi) if tried[-1] <= 1 else (lo, mid)
+        c_max = float(np.exp(lo))
+    return Certificate("return-map sampling and sos (return map)", [np.full(len(sol.t), float(c_max))],
+                       stats=Stats(sampled.stats.states, sampled.stats.failed, sampled.stats.rounds + len(tried)))

@@ -10,7 +10,9 @@ from ..control import GridSolution
 from ..kernels import sampling_kernel
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
+from .certificate import Branch, Certificate
 from .geometry import boundary_points, closed_loop_vdot, unit_directions
+from .hybrid import through_strikes
 from .options import VerifierOptions
 
 
@@ -92,3 +94,9 @@ def sampling_goal_rho(sys: System, x0: np.ndarray, u0: np.ndarray, S: np.ndarray
         else:
             lo = mid
     return float(lo)
+
+
+def sampling_certificate(branch: Branch) -> Certificate:
+    """The ``sampling`` certifier's levels: :func:`sampling_rho` on each piece, through a strike
+    by the rollouts through the real strike (:func:`lqrtree.funnels.hybrid.through_strikes`)."""
+    return through_strikes(branch, "sampling", sampling_rho)

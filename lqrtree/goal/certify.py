@@ -8,10 +8,9 @@ import numpy as np
 
 from ..control import lqr
 from ..funnels.basin import basin_shape, cycle_basin
-from ..funnels.fitted import FittedOptions, fitted_basin
-from ..funnels.options import VerifierOptions
-from ..funnels.return_map import cycle_funnel
-from ..funnels.verifiers import get_verifier
+from ..funnels.fitted import fitted_basin
+from ..funnels.options import FittedOptions, VerifierOptions
+from ..funnels.verifiers import core_certificate, goal_certificate
 from ..systems.base import System
 from .base import FixedPointGoal, Goal
 from .cycle import CycleGoal
@@ -24,31 +23,27 @@ def fixed_point_goal(sys: System, verifier: str, options: VerifierOptions,
     """The LQR at the fixed point and its region of attraction's level by ``verifier``."""
     xg, ug = sys.x_goal, sys.u_goal
     K, S = lqr(sys, xg, ug)
-    rho = get_verifier(verifier).goal(sys, xg, ug, S, K, options, rng)
-    return FixedPointGoal(xg, ug, S, K, rho)
+    return FixedPointGoal(xg, ug, S, K, goal_certificate(verifier, sys, xg, ug, S, K, options, rng).level)
 
 
 def goal_cycle(sys: System, gait: GaitOptions | None = None, verifier_options: VerifierOptions | None = None,
                seed: int = 0, verifier: str | None = None) -> CycleGoal:
     """Everything the tree needs of its goal: the gait, its controller (Alg. 1), its certified
-    core (:func:`~lqrtree.funnels.return_map.cycle_funnel`, then the verifier's own
-    :meth:`~lqrtree.funnels.verifiers.Verifier.cycle_core`: with ``verifier="sos"`` also the return
-    map's SoS level, the core's level the smaller of the two) and its basin
-    (:func:`~lqrtree.funnels.basin.cycle_basin`)."""
+    core (:func:`~lqrtree.funnels.verifiers.core_certificate`: the return map sampled, with
+    ``verifier="sos"`` also its SoS level, the core's level the smaller of the two) and its basin
+    (:func:`~lqrtree.funnels.basin.cycle_basin`); their certificates' records are the goal's
+    ``info["funnel"]`` and ``info["basin"]``."""
     gait = gait or GaitOptions()
     vo = verifier_options or VerifierOptions()
     cycle = find_limit_cycle(sys, gait, seed=seed)
     sol, info = periodic_tvlqr(sys, cycle, gait)
     shaped = cycle_shape(sys, sol, jump="resync")
     rng = np.random.default_rng([seed, 17])
-    rho_core, finfo = cycle_funnel(sys, shaped, vo, rng)
-    level = float(rho_core[0])
-    level, finfo = get_verifier(verifier or "sampling").cycle_core(sys, sol, shaped.S[0], level, vo, finfo)
-    core = (shaped.S, level)
+    core = core_certificate(verifier or "sampling", sys, sol, shaped, vo, rng)
     basin = basin_shape(sys, sol)
-    rho, binfo = cycle_basin(sys, basin, core, rng)
-    return CycleGoal(basin, rho, core, {"riccati": info, "funnel": finfo, "basin": binfo, **cycle.summary()},
-                     cycle=cycle)
+    cert = cycle_basin(sys, basin, (shaped.S, core.level), rng)
+    return CycleGoal(basin, cert.rhos[0], (shaped.S, core.level), {"riccati": info, "funnel": core.record(),
+                     "basin": cert.record(), **cycle.summary()}, cycle=cycle)
 
 
 def fitted_goal(sys: System, gait: GaitOptions | None = None, verifier_options: VerifierOptions | None = None,
@@ -58,9 +53,9 @@ def fitted_goal(sys: System, gait: GaitOptions | None = None, verifier_options: 
     set branches end in and the tree claims near the gait, far thicker than the basin's
     region-scaled ball."""
     base = goal_cycle(sys, gait, verifier_options, seed, verifier)
-    form, rho, finfo = fitted_basin(sys, base, np.random.default_rng([seed, 23]), fitted)
-    info = dict(base.info, funnels="fitted", fitted_basin=finfo)
-    return CycleGoal(base.funnel, rho, base.core, info, cycle=base.cycle, form=form)
+    cert = fitted_basin(sys, base, np.random.default_rng([seed, 23]), fitted)
+    info = dict(base.info, funnels="fitted", fitted_basin=cert.record())
+    return CycleGoal(base.funnel, cert.rhos[0], base.core, info, cycle=base.cycle, form=cert.forms[0])
 
 
 def make_goal(sys: System, verifier: str, options: VerifierOptions, funnels: str,

@@ -3,7 +3,7 @@ takes of the tree (:mod:`.snapshot`), one extension for fixed points (:mod:`.ext
 walkers (:mod:`.hybrid`), a branch's certificate by the build's verifier (:mod:`.branch`), the
 build under way (:mod:`.run`) and the loop itself (:mod:`.loop`: :func:`build`), with its report
 and checkpoint state (:mod:`.report`)."""
-from .branch import verify_branch
+from .branch import certify_branch
 from .extend import alternative_starts, consistent_nominal, extend, goal_tree
 from .hybrid import advance, tree_guess
 from .loop import build
@@ -14,6 +14,6 @@ from .snapshot import Snapshot, TreeLinks, snapshot
 
 __all__ = ["BuildOptions", "BuildReport", "BuildState", "Extension", "Funnels", "Outcome",
            "Snapshot", "TreeLinks", "WalkerOptions", "advance", "alternative_starts",
-           "build", "build_options", "consistent_nominal", "default_funnels", "extend",
+           "build", "build_options", "certify_branch", "consistent_nominal", "default_funnels", "extend",
            "falsification_block", "goal_tree",
-           "snapshot", "tree_guess", "verify_branch", "window"]
+           "snapshot", "tree_guess", "window"]

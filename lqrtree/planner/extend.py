@@ -17,7 +17,7 @@ from ..systems.base import System
 from ..trajectory import Segment, Trajectory
 from ..trajopt import collocate
 from ..tree import Tree
-from .branch import verify_branch
+from .branch import certified_extension
 from .hybrid import extend_hybrid
 from .options import BuildOptions
 from .report import Extension, Outcome
@@ -117,16 +117,7 @@ def extend(sys: System, snap: Snapshot, x_s: np.ndarray, seed, opts: BuildOption
         if cl_rho >= 0.25 * rho_end:
             sols, rho_end = cl_sols, cl_rho
     tm["tvlqr"] = time.perf_counter() - t
-    t = time.perf_counter()
-    try:
-        r = verify_branch(sys, sols[0], rho_end, opts, rng, stop)
-    except Exception as exc:  # a numerically failed program rejects the branch, not the build
-        tm["verify"] = time.perf_counter() - t
-        return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
-    tm["verify"] = time.perf_counter() - t
-    if not r[0] > opts.verifier_options.rho_floor:
-        return Extension(False, Outcome.EMPTY, timings=tm)
-    return Extension(True, Outcome.ADDED, [sols[0]], [r], int(rows[j]), tm)
+    return certified_extension(sys, sols[:1], rho_end, opts, rng, stop, int(rows[j]), tm)
 
 
 @dataclass(frozen=True)

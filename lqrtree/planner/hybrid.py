@@ -8,14 +8,11 @@ import time
 import numpy as np
 
 from ..control import tvlqr
-from ..funnels.fitted import fitted_funnel
-from ..funnels.hybrid import hybrid_rho
-from ..funnels.verifiers import get_verifier
 from ..stopping import NEVER, StopCondition
 from ..systems.base import System
 from ..trajectory import Segment, Trajectory
 from ..trajopt import collocate
-from .branch import to_goal, verify_branch
+from .branch import certified_extension
 from .options import BuildOptions
 from .report import Extension, Outcome
 from .snapshot import Snapshot, TreeLinks
@@ -96,9 +93,9 @@ def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
     """A walker's extension: nearest row by V / rho, a target ``opts.walker.leads_s`` ahead of it
     along the tree (the first lead whose collocation succeeds), hybrid collocation through the
     impact on the way (impact times free), the tree's motion as the first guess, TVLQR with the
-    jump, and the funnels: fitted to the branch's rollouts (``funnels="fitted"``,
-    :func:`lqrtree.funnels.fitted.fitted_funnel`) or the verifier's levels on the TVLQR's S,
-    backwards through the impact (:func:`lqrtree.funnels.hybrid.hybrid_rho`)."""
+    jump, and the funnels by the build's certifier (:func:`lqrtree.planner.branch.certified_extension`):
+    fitted to the branch's rollouts (``funnels="fitted"``) or the verifier's levels on the TVLQR's
+    S, backwards through the impact (:func:`lqrtree.funnels.hybrid.through_strikes`)."""
     links = snap.links
     rng = np.random.default_rng(seed)
     tm = {"trajopt": 0.0, "tvlqr": 0.0, "verify": 0.0}
@@ -115,30 +112,4 @@ def extend_hybrid(sys: System, snap: Snapshot, x_s, seed, opts: BuildOptions,
     t = time.perf_counter()
     sols = tvlqr(sys, res.trajectory, links.cost[target], substeps=opts.substeps, jump=opts.jump)
     tm["tvlqr"] = time.perf_counter() - t
-    t = time.perf_counter()
-    vo = opts.verifier_options
-    try:
-        if to_goal(sys, opts):
-            if links.tree is None:
-                raise ValueError("fitted funnels need the tree: snapshot(tree, with_tree=True)")
-            fitted, _ = fitted_funnel(links.tree, sols, target, rng, opts.walker.fitted)
-            tm["verify"] = time.perf_counter() - t
-            if fitted is None:
-                return Extension(False, Outcome.EMPTY, timings=tm)
-            return Extension(True, Outcome.ADDED, sols, fitted[1], int(target), tm, forms=fitted[0])
-        rhos = [None] * len(sols)
-        rhos[-1] = verify_branch(sys, sols[-1], float(links.rho[target]), opts, rng, stop)
-        for i in range(len(sols) - 2, -1, -1):
-            if not rhos[i + 1][0] > vo.rho_floor:
-                break
-            rhos[i] = hybrid_rho(sys, sols[i], sols[i + 1], rhos[i + 1], vo, rng,
-                                 (vo.rho_floor, 1e3 * float(rhos[i + 1][0])),
-                                 piece_rho=lambda sol, c: verify_branch(sys, sol, c, opts, rng, stop),
-                                 jump_ok=get_verifier(opts.verifier).jump_ok, stop=stop)
-    except Exception as exc:
-        tm["verify"] = time.perf_counter() - t
-        return Extension(False, Outcome.VERIFICATION, timings=tm, detail=f"{type(exc).__name__}: {exc}")
-    tm["verify"] = time.perf_counter() - t
-    if any(r is None for r in rhos) or not rhos[0][0] > vo.rho_floor:
-        return Extension(False, Outcome.EMPTY, timings=tm)
-    return Extension(True, Outcome.ADDED, sols, rhos, int(target), tm)
+    return certified_extension(sys, sols, float(links.rho[target]), opts, rng, stop, target, tm, links.tree)

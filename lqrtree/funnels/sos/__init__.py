@@ -62,10 +62,11 @@ the reason, which the planner counts as a failed branch.
 The model is a Taylor polynomial, so - as in the papers - the certificate is exact for the model
 and approximate for the true dynamics; funnels are also certified only at the sampled times.
 """
-from .funnel import sos_rho
+from .funnel import sos_certificate, sos_rho
 from .goal import sos_goal_rho
-from .jump import sos_jump_bound
+from .jump import sos_jump_bound, sos_jump_ok
 from .sdp import SosFailure
 from .taylor import taylor_closed_loop
 
-__all__ = ["SosFailure", "sos_rho", "sos_goal_rho", "sos_jump_bound", "taylor_closed_loop"]
+__all__ = ["SosFailure", "sos_certificate", "sos_rho", "sos_goal_rho", "sos_jump_bound", "sos_jump_ok",
+           "taylor_closed_loop"]

@@ -10,8 +10,11 @@ import numpy as np
 from ...control import GridSolution
 from ...stopping import NEVER, StopCondition
 from ...systems.base import System
+from ..certificate import Branch, Certificate
+from ..hybrid import through_strikes
 from .sdp import (SosFailure, Sdp, chain_cached, exponents, gram_map, gram_times_fixed, linear_poly,
                   space, squared_norm, times_fixed)
+from .jump import sos_jump_ok
 from .taylor import input_forms, modes, region_constraints, taylor_closed_loop, vdot_coeffs, whiten
 
 
@@ -299,3 +302,10 @@ def sos_rho(sys: System, sol: GridSolution, rho_final: float, opt, rng=None,
         rho = np.exp(np.interp(sol.t, sol.t[ks], np.log(rs)))
     rho[-1] = rho_final
     return rho
+
+
+def sos_certificate(branch: Branch) -> Certificate:
+    """The ``sos`` certifier's levels: :func:`sos_rho` on each piece and, through a strike, the SoS
+    jump condition (:func:`lqrtree.funnels.sos.jump.sos_jump_ok`) before the rollouts through the
+    real strike (:func:`lqrtree.funnels.hybrid.through_strikes`)."""
+    return through_strikes(branch, "sos", sos_rho, sos_jump_ok)

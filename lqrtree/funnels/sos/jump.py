@@ -69,3 +69,18 @@ def sos_jump_bound(sys: System, x_minus: np.ndarray, S_minus: np.ndarray, rho_mi
                mu: -times_fixed(g, 1, n, 0, D - 1, D), Q: -Gm}, p)
     z, _ = sdp.solve(chain_cached(opt.sos.solver), gam)
     return np.inf if z is None else max(float(z[0]), 0.0)
+
+
+def sos_jump_ok(sys: System, A, rhoA: np.ndarray, B, rhoB: np.ndarray, opt) -> bool:
+    """The ``sos`` certifier's jump condition: every slice of the last ``impact_window`` of A (a
+    TVLQR grid) that meets the guard maps, through the reset's Taylor polynomial, into B's funnel
+    at its start (where the policy restarts its clock at a strike, early or late), certified by
+    one SDP per slice (:func:`sos_jump_bound`)."""
+    G = len(A.t)
+    w = max(2, int(round(opt.impact_window * (G - 1))))
+    for k in range(G - 1 - w, G):
+        if rhoA[k] <= 0:
+            return False
+        if sos_jump_bound(sys, A.x0[k], A.S[k], float(rhoA[k]), B.x0[0], B.S[0], opt) > rhoB[0]:
+            return False
+    return True
