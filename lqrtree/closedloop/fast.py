@@ -84,7 +84,7 @@ class CompiledPaths:
         x_prev, t_prev, u_prev = (c(tr.x_prev, dtype=float).copy(), c(tr.t_prev, dtype=float).copy(),
                                   c(tr.u_prev, dtype=float).copy())
         out = self.walker(x0, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt,
-                          tr.feedforward_lead, True, stop_on_fall)
+                          tr.feedforward_lead, stop_on_fall)
         tr.piece, tr.offset, tr.x_prev, tr.t_prev, tr.u_prev = piece, offset, x_prev, t_prev, u_prev
         return out
 

@@ -240,35 +240,23 @@ class Tracker:
         return i0, i1, a, x0
 
     # ---- impacts --------------------------------------------------------------------------
-    def _impact_time(self, idx: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def impact_time(self, x_prev: np.ndarray, u_prev: np.ndarray, t_prev, t) -> np.ndarray:
         """When the impact seen at samples t_prev -> t happened: the last pre-impact state's guard
-        value over its rate (input held), clipped to the sample interval.  Restarting the clock at
-        the sample instead would leave a phase error of up to one sample period, which the thin
-        funnels around a gait do not forgive."""
-        xp = self.x_prev[idx]
-        g = self.sys.guard(xp)
-        rate = np.einsum("bi,bi->b", self.sys.guard_gradient(xp), self.sys.f(xp, self.u_prev[idx]))
-        tp = self.t_prev[idx]
-        dt = np.where(rate < 0, -g / np.where(rate < 0, rate, -1.0), t[idx] - tp)
-        return np.clip(tp + dt, tp, t[idx])
+        value over its rate (input u_prev held), clipped to the sample interval.  Restarting the
+        clock at the sample instead would leave a phase error of up to one sample period, which
+        the thin funnels around a gait do not forgive."""
+        g = self.sys.guard(x_prev)
+        rate = np.einsum("bi,bi->b", self.sys.guard_gradient(x_prev), self.sys.f(x_prev, u_prev))
+        dt = np.where(rate < 0, -g / np.where(rate < 0, rate, -1.0), t - t_prev)
+        return np.clip(t_prev + dt, t_prev, t)
 
-    def _resync(self, idx: np.ndarray, t: np.ndarray, X: np.ndarray) -> None:
+    def _resync(self, idx: np.ndarray, t: np.ndarray) -> None:
         """Enter the post-impact piece after an expected impact."""
-        p = self.piece[idx]
-        p_next = self.next_piece[p]
+        p_next = self.next_piece[self.piece[idx]]
         # the clock restarts at the post-impact piece's start, so phase errors never outlive a step
-        self.offset[idx] = self.t0[p_next] - self._impact_time(idx, t)
+        self.offset[idx] = self.t0[p_next] - self.impact_time(self.x_prev[idx], self.u_prev[idx],
+                                                              self.t_prev[idx], t[idx])
         self.piece[idx] = p_next
-
-    def resync_one(self, piece: int, offset: float, t_prev: float, x_prev: np.ndarray,
-                   u_prev: np.ndarray, t: float, x: np.ndarray) -> tuple[int, float]:
-        """One closed loop's handover at the expected impact seen between its sample (t_prev,
-        x_prev, input u_prev) and (t, x): its (piece, clock offset) after it, as :meth:`__call__`
-        enters the post-impact piece (the tracker's loops become this one)."""
-        self.piece, self.offset, self.t_prev = np.array([piece]), np.array([offset]), np.array([t_prev])
-        self.x_prev, self.u_prev = x_prev[None], u_prev[None]
-        self._resync(np.array([0]), np.array([t]), x[None])
-        return int(self.piece[0]), float(self.offset[0])
 
     # ---- control ------------------------------------------------------------------------
     def __call__(self, t, X: np.ndarray) -> np.ndarray:
@@ -285,7 +273,7 @@ class Tracker:
                 expected = hit & self.impact[self.piece]
                 idx = np.nonzero(expected)[0]
                 if len(idx):
-                    self._resync(idx, t, X)
+                    self._resync(idx, t)
                 new = new | (hit & ~expected)
         hold = np.zeros(len(X))
         if self.hybrid:

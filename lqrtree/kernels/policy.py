@@ -143,16 +143,20 @@ def deviation(x, p, tau, pint, pflt, rows, sysv, d):
 
 
 @jit(inline="always")
-def law(t, x, p, offset, hand_over, limit, ff, lead, pint, pflt, rows, sysv, d, u):
-    """The tracking law of one loop (Tracker.__call__ past its impact checks, in its arithmetic):
-    hand over at the ends of pieces (if ``hand_over``; up to 8 times), u = sat(u0 - K d) with u0
-    and K linear between the rows (u0 fed forward ``lead`` seconds when ``ff``), into u.  Returns
-    (p, offset, outside): the loop's piece and clock after the hand-overs, and whether
-    V = d' S d > limit * rho there."""
+def law(t, x, p, offset, t_imp, hand_over, limit, lead, pint, pflt, rows, sysv, d, u):
+    """The tracking law of one loop at one sample (Tracker.__call__ once impacts are seen and
+    loops entered, in its arithmetic), into u: an expected impact that happened at ``t_imp`` (NaN:
+    none) restarts the clock at the post-impact piece's start (Tracker._resync); hand-overs at
+    the ends of pieces (if ``hand_over``; up to 8); u = sat(u0 - K d), K linear between the rows
+    and u0 fed forward ``lead`` seconds.  Returns (p, offset, outside): the loop's piece and clock
+    after them, and whether V = d' S d > limit * rho there."""
     n, m = x.shape[0], u.shape[0]
     cu, cK = 2 * n, 2 * n + m
     cS = cK + m * n
     cr = cS + n * n
+    if t_imp == t_imp:
+        p = pint[p, 2]
+        offset = pflt[p, 0] - t_imp
     for _ in range(8 if hand_over else 0):
         tau = t + offset
         if pint[p, 3] or not tau > pflt[p, 1]:
@@ -166,9 +170,7 @@ def law(t, x, p, offset, hand_over, limit, ff, lead, pint, pflt, rows, sysv, d, 
         for j in range(n):
             V += d[i] * rows[i0, cS + i * n + j] * d[j]
     outside = V > limit * ((1 - a) * rows[i0, cr] + a * rows[i1, cr])
-    j0, j1, b = i0, i1, a
-    if ff:
-        j0, j1, b = grid(p, tau + lead, pint, pflt)
+    j0, j1, b = grid(p, tau + lead, pint, pflt)
     for i in range(m):
         Kd = 0.0
         for j in range(n):
@@ -184,11 +186,11 @@ def law(t, x, p, offset, hand_over, limit, ff, lead, pint, pflt, rows, sysv, d, 
 
 
 @jit()
-def control_one(t, x, p, offset, limit, ff, lead, pint, pflt, rows, sysv, u):
+def control_one(t, x, p, offset, t_imp, limit, lead, pint, pflt, rows, sysv, u):
     """:func:`law` of the single-loop controller (lqrtree.policy.TreeController): (p, offset,
     outside) and the input into u."""
     d = np.empty(x.shape[0])
-    return law(t, x, p, offset, True, limit, ff, lead, pint, pflt, rows, sysv, d, u)
+    return law(t, x, p, offset, t_imp, True, limit, lead, pint, pflt, rows, sysv, d, u)
 
 
 @jit()
@@ -200,7 +202,7 @@ def batch_law(t, X, piece, offset, hand_over, limit, pint, pflt, rows, sysv, out
     u = np.empty((B, m))
     d = np.empty(n)
     for b in range(B):
-        piece[b], offset[b], outside[b] = law(t[b], X[b], piece[b], offset[b], hand_over, limit, False, 0.0,
+        piece[b], offset[b], outside[b] = law(t[b], X[b], piece[b], offset[b], np.nan, hand_over, limit, 0.0,
                                               pint, pflt, rows, sysv, d, u[b])
     return u
 
@@ -229,14 +231,14 @@ def lookup_kernel(tr):
 
 
 def control_kernel(tr):
-    """``step(t, x, p, offset, limit, ff, lead, u) -> (p, offset, outside)``: the single loop's
+    """``step(t, x, p, offset, t_imp, limit, lead, u) -> (p, offset, outside)``: the single loop's
     tracking call (:func:`control_one`) on the chain of the tracker ``tr``, compiled; None where
     numba is off."""
     if not core.available():
         return None
     arrays = TrackingArrays.of(tr)
 
-    def step(t, x, p, offset, limit, ff, lead, u):
-        return control_one(t, x, p, offset, limit, ff, lead, *arrays, u)
+    def step(t, x, p, offset, t_imp, limit, lead, u):
+        return control_one(t, x, p, offset, t_imp, limit, lead, *arrays, u)
 
     return step

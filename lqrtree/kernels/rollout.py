@@ -61,6 +61,17 @@ def step_hybrid(p, x, u, dt, xn, xc, xplus, k1, k2, k3, k4, y):
     return True, hi
 
 
+@template(models="hybrid", inline="always")
+def impact_time(p, xp, up, tp, t, xdot):
+    """Tracker.impact_time of one loop: the guard of its last pre-impact sample (tp, xp, input up)
+    over the guard's rate, clipped to the sample interval [tp, t]."""
+    f_one(p, xp, up, xdot)
+    rate = guard_rate_one(p, xp, xdot)
+    g = guard_one(p, xp)
+    dti = -g / rate if rate < 0 else t - tp
+    return min(max(tp + dti, tp), t)
+
+
 @jit(inline="always")
 def entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d):
     """BatchPolicy.entry_clock of a walker's state x on flat row r: two Newton steps along the
@@ -87,10 +98,10 @@ def entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d):
 
 
 @template(models="hybrid")
-def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, steps, lead,
-                    resync, freeze, pint, pflt, rows, sysv, imp, fpiece, ft,
-                    lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost,
-                    xs, us, impacts, fallen, itimes, nimp):
+def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, steps, lead, freeze,
+                   pint, pflt, rows, sysv, imp, fpiece, ft,
+                   lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost,
+                   xs, us, impacts, fallen, itimes, nimp):
     B, n = X.shape
     m = us.shape[2]
     x, xn, xc, xplus = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -104,23 +115,13 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
         fell = False
         for k in range(steps):
             t = t0 + dt * k
-            # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry)
-            enter = False
+            # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry): an expected
+            # impact seen in the state stream re-synchronises the clock (law), an unexpected one
+            # enters the funnel looked up
+            t_imp, enter = np.nan, False
             if kn and seen_one(p, xprev[i], x):
                 if imp[pc]:
-                    # _impact_time: the last pre-impact sample's guard over its rate, input held
-                    f_one(p, xprev[i], uprev[i], k1)
-                    rate = guard_rate_one(p, xprev[i], k1)
-                    g = guard_one(p, xprev[i])
-                    dti = -g / rate if rate < 0 else t - tp
-                    t_imp = min(max(tp + dti, tp), t)
-                    pn = pint[pc, 2]
-                    if resync:
-                        off = pflt[pn, 0] - t_imp
-                    else:
-                        late = (t_imp + off) - pflt[pc, 1]
-                        off = pflt[pn, 0] + late - t_imp
-                    pc = pn
+                    t_imp = impact_time(p, xprev[i], uprev[i], tp, t, k1)
                 else:
                     enter = True
             hold = max(t - tp, 0.0) if kn else 0.0
@@ -131,7 +132,7 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 r = lookup_one(x, lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost)
                 pc = fpiece[r]
                 off = entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d) - t
-            pc, off, _ = law(t, x, pc, off, True, np.inf, True, lead * hold, pint, pflt, rows, sysv, d, u)
+            pc, off, _ = law(t, x, pc, off, t_imp, True, np.inf, lead * hold, pint, pflt, rows, sysv, d, u)
             for j in range(m):
                 uprev[i, j] = u[j]
                 us[i, k, j] = u[j]
@@ -169,9 +170,9 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
 
 
 def walker_rollout_kernel(tr):
-    """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze) ->
+    """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze) ->
     (T, xs, us, impacts, fallen, impact_times)`` (``lead``: the feed-forward fraction of a sample;
-    ``resync``: an impact restarts the clock; ``freeze``: a fallen loop stays put) for a hybrid
+    ``freeze``: a fallen loop stays put) for a hybrid
     model's own dynamics on the chain of the tracker ``tr``, updating the loops' piece, offset,
     x_prev, t_prev and u_prev in place; None where numba is off or the model is not all derived."""
     sys = tr.sys
@@ -182,7 +183,7 @@ def walker_rollout_kernel(tr):
     c = np.ascontiguousarray
     fixed = (*TrackingArrays.of(tr), c(tr.impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + lookup_arrays(tr)
 
-    def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze=True):
+    def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze=True):
         X = c(X, float)
         B, n = X.shape
         steps = int(round(duration / dt))
@@ -192,7 +193,7 @@ def walker_rollout_kernel(tr):
         impacts, fallen = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         itimes, nimp = np.empty((B, max(steps, 1))), np.zeros(B, dtype=np.int64)
         mk.walker_rollout(p, X, piece, offset, x_prev, t_prev, u_prev, known, float(t0), float(dt),
-                          steps, float(lead), bool(resync), bool(freeze), *fixed,
+                          steps, float(lead), bool(freeze), *fixed,
                           xs, us, impacts, fallen, itimes, nimp)
         T = t0 + dt * np.arange(steps + 1)
         times = [itimes[b, :nimp[b]].tolist() for b in range(B)]

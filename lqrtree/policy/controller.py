@@ -11,21 +11,22 @@ from .batch import BatchPolicy
 class TreeController:
     """``ctrl(t, x) -> u`` for one closed loop (SPEC §4); ``reset()`` forgets the funnel in use.
 
-    The :class:`BatchPolicy`'s decisions on one loop.  Where numba runs, its per-call tracking is
-    one compiled call (lqrtree.kernels.control_kernel, the tracking law's twin: numpy's per-call
-    overhead dominates for a single state), with impacts, entries and look-ups in Python around
-    it; elsewhere it is the batch policy on a batch of one.
+    The :class:`BatchPolicy`'s decisions on one loop.  Where numba runs, the tracking law is one
+    call of its compiled implementation (lqrtree.kernels.control_kernel, the law of the batch
+    policy's compiled paths: numpy's per-call overhead dominates for a single state), hand-overs
+    and the clock's restart at an expected impact included; the impact's instant, entries and
+    re-look-ups are the batch policy's (impact_time, enter_rows, entry_clock, lookup, holds).
+    Elsewhere it is the batch policy on a batch of one.
     """
 
     def __init__(self, tree, root_only: bool = False, entry: bool | None = None):
         self._b = b = BatchPolicy(tree, root_only=root_only, entry=entry)
-        self._umin = tree.system.u_min
         self._shape, self._m = (tree.system.n,), tree.system.m
         #: the compiled call (lqrtree.kernels.control_kernel; None: the batch policy), made and run
         #: once here with the compiled look-up, so that no call of the loop pays their loading
         self._step = kernels.control_kernel(b)
         if self._step is not None:
-            self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, 2.0, False, 0.0, np.empty(len(self._umin)))
+            self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, np.nan, 2.0, 0.0, np.empty(self._m))
             b.lookup(b.fl.x0[:1].copy())
         self.reset()
 
@@ -35,7 +36,7 @@ class TreeController:
         self._offset = 0.0
         self._x_prev = None
         self._t_prev = 0.0
-        self._u_prev = np.zeros(len(self._umin))
+        self._u_prev = np.zeros(self._m)
         self._last_lookup = -np.inf
         self._committed = False
         self._chosen = False
@@ -64,49 +65,37 @@ class TreeController:
         if self._step is None:
             return self._b(t, x[None])[0]
         b = self._b
-        hold = 0.0
+        hold, t_imp = 0.0, np.nan
         if b.hybrid:
             if self._x_prev is not None:
                 hold = max(t - self._t_prev, 0.0)
             if self._p >= 0 and b.sys.impact_detected(self._x_prev, x):
-                if b.impact[self._p]:
-                    # the batch policy's re-synchronisation, on a one-element batch
-                    self._p, self._offset = b.resync_one(self._p, self._offset, self._t_prev, self._x_prev,
-                                                         self._u_prev, t, x)
+                if b.impact[self._p]:        # expected: the law restarts the clock at t_imp
+                    t_imp = float(b.impact_time(self._x_prev[None], self._u_prev[None], self._t_prev, t)[0])
                 else:
                     self._p = -1
-            self._x_prev = x.copy()
-            self._t_prev = t
+            self._x_prev, self._t_prev = x.copy(), t
         if self._p < 0:
             self._enter(t, x)
-        u = self._track_compiled(t, x, hold)
+        u = np.empty(self._m)
+        lead, limit = b.feedforward_lead * hold, 1.0 + float(b.relookup_margin)
+        self._p, self._offset, outside = self._step(t, x, self._p, self._offset, t_imp, limit, lead, u)
+        if (outside and b.relookup and not self._committed and t - self._last_lookup >= b.relookup_period_s
+                and not b.stay[self._p] and self._relook(t, x)):
+            self._p, self._offset, _ = self._step(t, x, self._p, self._offset, np.nan, limit, lead, u)
         self._u_prev = u
         return u
 
     def _relook(self, t: float, x: np.ndarray) -> bool:
-        """Pushed out of the funnel being tracked: take another one if it holds the state (True)."""
-        fl = self._b.fl
-        self._last_lookup = t
-        r = int(self._lookup(x)[0])
-        dn = self._b.sys.wrap(x - fl.x0[r])
-        if dn @ fl.form[r] @ dn <= fl.rho[r]:
-            self._p = int(fl.piece[r])
-            self._offset = float(fl.t[r]) - t
-            return True
-        return False
-
-    def _track_compiled(self, t: float, x: np.ndarray, hold: float) -> np.ndarray:
-        """The tracking law's input in one compiled call (two when the loop takes another funnel)."""
+        """Pushed out of the funnel being tracked: take the one looked up if it holds the state
+        (True), as BatchPolicy's re-look-up does."""
         b = self._b
-        u = np.empty(self._m)
-        ff = hold > 0.0                          # hybrid systems only (hold is 0 otherwise)
-        lead = b.feedforward_lead * hold
-        check = b.relookup and not self._committed and t - self._last_lookup >= b.relookup_period_s
-        limit = 1.0 + float(b.relookup_margin)
-        self._p, self._offset, outside = self._step(t, x, self._p, self._offset, limit, ff, lead, u)
-        if check and outside and not b.stay[self._p] and self._relook(t, x):
-            self._p, self._offset, _ = self._step(t, x, self._p, self._offset, limit, ff, lead, u)
-        return u
+        self._last_lookup = t
+        r = self._lookup(x)
+        if not b.holds(x[None], r)[0]:
+            return False
+        self._p, self._offset = int(b.fl.piece[r[0]]), float(b.fl.t[r[0]]) - t
+        return True
 
     @property
     def piece(self) -> int:
