@@ -7,8 +7,9 @@
 * a walker's loops that never look up on their own (the verifiers' and entry's test rollouts):
   the whole rollout, impacts included, in one compiled loop.
 
-Each is the numpy law's twin in its arithmetic and order (tests/test_kernels.py,
-tests/test_policy.py); None where numba is off or the system is not one the kernels compile.
+Each runs the law's compiled implementation (:func:`lqrtree.kernels.policy.law`), tested against
+the numpy :class:`~lqrtree.closedloop.tracking.Tracker` (tests/test_kernels.py, tests/test_policy.py);
+None where numba is off or the system is not one the kernels compile.
 """
 from __future__ import annotations
 

@@ -16,7 +16,10 @@ a clock offset (its time on the piece is t + offset).  A call, given (t, X):
 5. with ``relookup``, a loop pushed out of its funnel (V > (1 + margin) rho) looks again, at most
    every ``relookup_period_s``, and switches to a funnel that holds it.
 
-The compiled paths (:mod:`lqrtree.closedloop.fast`) run the same law in the same arithmetic.
+This numpy class is the law's reference: the oracle the compiled implementation
+(:func:`lqrtree.kernels.policy.law`, chosen per tracker by :mod:`lqrtree.closedloop.fast`) is tested
+against, the law where numba is off, and the batched call of hybrid systems (whose impacts it sees
+by the system's numpy methods).
 """
 from __future__ import annotations
 

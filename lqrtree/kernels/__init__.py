@@ -6,8 +6,9 @@
 * ``generate``: each model's compiled module, generated from its definition
   (:class:`lqrtree.systems.Model`): the model's functions one state at a time (``model`` names
   them) and the templates on them;
-* ``policy``: the single-loop policy (:class:`lqrtree.policy.TreeController`), its look-up of one
-  state and its per-call tracking, and the tracking law of trees without impacts;
+* ``policy``: the tracking law's implementation (its numpy oracle:
+  :class:`lqrtree.closedloop.Tracker`): the look-up of one state and the law of one loop at one
+  sample, which the single-loop policy, the batched call and every compiled rollout run;
 * ``rollout``: a walker's closed loops under the tree's tracking, impacts included, as
   ``simulate`` runs them with a :class:`lqrtree.closedloop.Tracker` that does not
   look up again (the verifiers' impact checks, entry by simulation's test rollouts);

@@ -1,7 +1,11 @@
-"""The tracking law compiled (:class:`lqrtree.closedloop.tracking.Tracker`'s twin, one loop at a
-time in its arithmetic): the look-up of one state, the law of one loop (:func:`law`) for the
-single-loop controller (lqrtree.policy.TreeController), for trees without impacts (:func:`batch_law`)
-and inside the walker's compiled rollouts (lqrtree.kernels.rollout)."""
+"""The tracking law's implementation, compiled: the look-up of one state (:func:`lookup_one`) and
+the law of one loop at one sample (:func:`law`: the clock's restart at an expected impact,
+hand-overs, the feed-forward lead, the input), which every compiled path runs: the single-loop
+controller (:func:`control_one`, lqrtree.policy.TreeController), the batched call and rollouts of
+trees without impacts (:func:`batch_law`, lqrtree.kernels.rollout.fixed_point_rollout) and the
+walker's rollouts (lqrtree.kernels.rollout.walker_rollout).  The numpy
+:class:`lqrtree.closedloop.tracking.Tracker` is its oracle (the tests hold these to its arithmetic)
+and the law where numba is off."""
 from __future__ import annotations
 
 from typing import NamedTuple

@@ -1,16 +1,16 @@
-"""A walker's closed loops under the tree's tracking, impacts included, compiled: what
-``simulation.simulate`` does with a :class:`lqrtree.policy.BatchPolicy` that never looks up again
-on its own (the verifiers' impact checks, the cycle's basin, entry by simulation's test rollouts).
+"""Closed loops under the tree's tracking law, compiled whole: what ``simulation.simulate`` does
+with a :class:`lqrtree.policy.BatchPolicy`, noise-free.  The law at each sample is the one
+implementation, :func:`lqrtree.kernels.policy.law` (its oracle: the numpy
+:class:`lqrtree.closedloop.Tracker`, which the tests hold these rollouts to).
 
-Each loop in turn, step by step, in the numpy code's arithmetic and order:
-the policy's call (an impact seen in the state stream: the expected one re-synchronises the clock
-at the post-impact piece, estimated from the guard's rate; an unexpected one looks the state up
-and enters the funnel found at its refined clock; hand-overs at the ends of pieces; the TVLQR
-input, the nominal input fed forward half a sample), then one RK4 step with the strike searched
-(Illinois) and the reset applied, and a fallen loop frozen.  Trees without impacts (the
-cart-pole's) have their own loop below, which hands the rare step at which a loop looks up again
-back to numpy.  Both are templates (:func:`lqrtree.kernels.core.template`): each model's
-generated module (:mod:`lqrtree.kernels.generate`) compiles them on its own functions.
+A walker's loops that never look up again on their own (the verifiers' impact checks, the cycle's
+basin, entry by simulation's test rollouts), each in turn, step by step: an impact seen in the
+state stream (the expected one's instant estimated from the guard's rate, handed to the law; an
+unexpected one looks the state up and enters the funnel found at its refined clock), the law,
+then one RK4 step with the strike searched (Illinois) and the reset applied, a fallen loop frozen.
+Trees without impacts (the cart-pole's) have their own loop below, which hands the rare step at
+which a loop looks up again back to numpy.  Both are templates (:func:`lqrtree.kernels.core.template`):
+each model's generated module (:mod:`lqrtree.kernels.generate`) compiles them on its own functions.
 """
 from __future__ import annotations
 
@@ -70,6 +70,16 @@ def impact_time(p, xp, up, tp, t, xdot):
     g = guard_one(p, xp)
     dti = -g / rate if rate < 0 else t - tp
     return min(max(tp + dti, tp), t)
+
+
+@template(inline="always")
+def bad_one(p, x):
+    """simulation.freeze_falls's test of one state: a fall, or a coordinate not finite."""
+    bad = fallen_one(p, x)
+    for j in range(x.shape[0]):
+        if not np.isfinite(x[j]):
+            bad = True
+    return bad
 
 
 @jit(inline="always")
@@ -142,10 +152,7 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 impacts[i] += 1
                 itimes[i, nimp[i]] = t + frac * dt
                 nimp[i] += 1
-            bad = fallen_one(p, xn)
-            for j in range(n):
-                if not np.isfinite(xn[j]):
-                    bad = True
+            bad = bad_one(p, xn)
             if not (freeze and (bad or fell)):
                 for j in range(n):
                     x[j] = xn[j]
@@ -238,10 +245,7 @@ def fixed_point_rollout(p, k, steps, dt, T, xs, us, fallen, stop_on_fall, piece,
             for j in range(u.shape[1]):
                 us[b, k, j] = u[b, j]
             rk4_one(p, X[b], u[b], dt, xn, k1, k2, k3, k4, y)
-            bad = fallen_one(p, xn)
-            for i in range(n):
-                if not np.isfinite(xn[i]):
-                    bad = True
+            bad = bad_one(p, xn)
             if stop_on_fall and (bad or fallen[b]):
                 for i in range(n):
                     xn[i] = xs[b, k, i]
