@@ -28,19 +28,25 @@ class CompiledPaths:
         sys = tr.sys
         #: lookup_rows of one state compiled (kernels.lookup_kernel; None: numpy)
         self.row = kernels.lookup_kernel(tr)
-        # trees without impacts, on a system with the base wrap and saturation: a call is one
-        # compiled loop over the closed loops (kernels.batch_law), on these arrays
-        self.fixed_point = None
-        if (kernels.available() and not tr.hybrid
-                and type(sys).wrap is System.wrap and type(sys).saturate is System.saturate):
-            self.fixed_point = kernels.TrackingArrays.of(tr)
+        #: the chain's arrays for the compiled law (kernels.TrackingArrays), on a system with the
+        #: base wrap and saturation (None: numpy)
+        self.arrays = None
+        if kernels.available() and type(sys).wrap is System.wrap and type(sys).saturate is System.saturate:
+            self.arrays = kernels.TrackingArrays.of(tr)
+        # trees without impacts: a call is one compiled loop over the closed loops (kernels.batch_law)
+        self.fixed_point = None if tr.hybrid else self.arrays
         #: the whole noise-free rollout of such a tree, compiled (kernels.fixed_point_rollout_kernel)
         self.fixed_point_run = (kernels.fixed_point_rollout_kernel(sys) if self.fixed_point is not None else None)
         # a walker's loops that never look up on their own (the verifiers' and entry's test
         # rollouts): simulate runs them in one compiled loop (kernels.rollout)
         self.walker = None
-        if tr.hybrid and not tr.relookup and tr.chooser is None:
-            self.walker = kernels.walker_rollout_kernel(tr)
+        if tr.hybrid and not tr.relookup and tr.chooser is None and self.arrays is not None:
+            self.walker = kernels.walker_rollout_kernel(tr, self.arrays)
+
+    def step(self, t, x, p: int, offset: float, t_imp: float, limit: float, lead: float, u):
+        """The law of one loop at one sample (kernels.control_one: the single-loop controller's
+        call; ``arrays`` needed): its (piece, offset, outside) after it, the input into u."""
+        return kernels.control_one(t, x, p, offset, t_imp, limit, lead, *self.arrays, u)
 
     # ---- trees without impacts --------------------------------------------------------------
     def compiled_call(self, t, X: np.ndarray, piece, offset, hand_over: bool = True, limit: float = np.inf):

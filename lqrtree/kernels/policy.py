@@ -233,16 +233,3 @@ def lookup_kernel(tr):
 
     return row
 
-
-def control_kernel(tr):
-    """``step(t, x, p, offset, t_imp, limit, lead, u) -> (p, offset, outside)``: the single loop's
-    tracking call (:func:`control_one`) on the chain of the tracker ``tr``, compiled; None where
-    numba is off."""
-    if not core.available():
-        return None
-    arrays = TrackingArrays.of(tr)
-
-    def step(t, x, p, offset, t_imp, limit, lead, u):
-        return control_one(t, x, p, offset, t_imp, limit, lead, *arrays, u)
-
-    return step

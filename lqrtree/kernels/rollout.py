@@ -20,7 +20,7 @@ from ..systems.base import System
 from .core import jit, rk4_one, template
 from .generate import model_kernels
 from .model import active_one, f_one, fallen_one, guard_one, guard_rate_one, reset_one, seen_one
-from .policy import TrackingArrays, batch_law, deviation, law, lookup_arrays, lookup_one
+from .policy import batch_law, deviation, law, lookup_arrays, lookup_one
 
 #: the methods a walker's compiled rollout stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "fallen", "impact_detected")
@@ -176,19 +176,20 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 us[i, steps, j] = us[i, steps - 1, j]
 
 
-def walker_rollout_kernel(tr):
+def walker_rollout_kernel(tr, arrays):
     """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze) ->
     (T, xs, us, impacts, fallen, impact_times)`` (``lead``: the feed-forward fraction of a sample;
-    ``freeze``: a fallen loop stays put) for a hybrid
-    model's own dynamics on the chain of the tracker ``tr``, updating the loops' piece, offset,
-    x_prev, t_prev and u_prev in place; None where numba is off or the model is not all derived."""
+    ``freeze``: a fallen loop stays put) for a hybrid model's own dynamics on the chain of the
+    tracker ``tr`` (its :class:`TrackingArrays` ``arrays``: a system with the base wrap and
+    saturation), updating the loops' piece, offset, x_prev, t_prev and u_prev in place; None where
+    numba is off or the model is not all derived."""
     sys = tr.sys
     mk = model_kernels(sys, *_WALKER_METHODS) if sys.hybrid else None
-    if mk is None or type(sys).wrap is not System.wrap or type(sys).saturate is not System.saturate:
+    if mk is None:
         return None
     fl, p = tr.fl, sys.parameter_vector
     c = np.ascontiguousarray
-    fixed = (*TrackingArrays.of(tr), c(tr.impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + lookup_arrays(tr)
+    fixed = (*arrays, c(tr.impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + lookup_arrays(tr)
 
     def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze=True):
         X = c(X, float)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import kernels
 from .batch import BatchPolicy
 
 
@@ -12,7 +11,7 @@ class TreeController:
     """``ctrl(t, x) -> u`` for one closed loop (SPEC §4); ``reset()`` forgets the funnel in use.
 
     The :class:`BatchPolicy`'s decisions on one loop.  Where numba runs, the tracking law is one
-    call of its compiled implementation (lqrtree.kernels.control_kernel, the law of the batch
+    call of its compiled implementation (lqrtree.kernels.control_one, the law of the batch
     policy's compiled paths: numpy's per-call overhead dominates for a single state), hand-overs
     and the clock's restart at an expected impact included; the impact's instant, entries and
     re-look-ups are the batch policy's (impact_time, enter_rows, entry_clock, lookup, holds).
@@ -22,9 +21,9 @@ class TreeController:
     def __init__(self, tree, root_only: bool = False, entry: bool | None = None):
         self._b = b = BatchPolicy(tree, root_only=root_only, entry=entry)
         self._shape, self._m = (tree.system.n,), tree.system.m
-        #: the compiled call (lqrtree.kernels.control_kernel; None: the batch policy), made and run
-        #: once here with the compiled look-up, so that no call of the loop pays their loading
-        self._step = kernels.control_kernel(b)
+        #: the compiled call (kernels.control_one by CompiledPaths.step; None: the batch policy),
+        #: run once here with the compiled look-up, so that no call of the loop pays their loading
+        self._step = b.fast.step if b.fast.arrays is not None else None
         if self._step is not None:
             self._step(0.0, b.fl.x0[0].copy(), 0, 0.0, np.nan, 2.0, 0.0, np.empty(self._m))
             b.lookup(b.fl.x0[:1].copy())
