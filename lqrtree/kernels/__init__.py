@@ -6,8 +6,9 @@
 * ``generate``: each model's compiled module, generated from its definition
   (:class:`lqrtree.systems.Model`): the model's functions one state at a time (``model`` names
   them) and the templates on them;
-* ``policy``: the single-loop policy (:class:`lqrtree.policy.TreeController`), its look-up of one
-  state and its per-call tracking, and the tracking law of trees without impacts;
+* ``policy``: the tracking law's implementation (its numpy oracle:
+  :class:`lqrtree.closedloop.Tracker`): the look-up of one state and the law of one loop at one
+  sample, which the single-loop policy, the batched call and every compiled rollout run;
 * ``rollout``: a walker's closed loops under the tree's tracking, impacts included, as
   ``simulate`` runs them with a :class:`lqrtree.closedloop.Tracker` that does not
   look up again (the verifiers' impact checks, entry by simulation's test rollouts);
@@ -30,11 +31,11 @@ beside each generated module), so build workers do not each pay the compilation.
 from .collocation import hermite_simpson_defects, hermite_simpson_midpoints
 from .core import available
 from .generate import jacobians_kernel, model_kernels, reset_kernel, rk4_kernel
-from .policy import TrackingArrays, batch_law, control_kernel, lookup_kernel
+from .policy import TrackingArrays, batch_law, control_one, lookup_kernel
 from .riccati import riccati_sweep
 from .rollout import fixed_point_rollout_kernel, walker_rollout_kernel
 from .verifier import sampling_kernel
 
-__all__ = ["available", "model_kernels", "TrackingArrays", "batch_law", "rk4_kernel", "jacobians_kernel", "reset_kernel", "control_kernel", "lookup_kernel",
+__all__ = ["available", "model_kernels", "TrackingArrays", "batch_law", "rk4_kernel", "jacobians_kernel", "reset_kernel", "control_one", "lookup_kernel",
            "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel",
            "walker_rollout_kernel", "fixed_point_rollout_kernel"]

@@ -1,16 +1,16 @@
-"""A walker's closed loops under the tree's tracking, impacts included, compiled: what
-``simulation.simulate`` does with a :class:`lqrtree.policy.BatchPolicy` that never looks up again
-on its own (the verifiers' impact checks, the cycle's basin, entry by simulation's test rollouts).
+"""Closed loops under the tree's tracking law, compiled whole: what ``simulation.simulate`` does
+with a :class:`lqrtree.policy.BatchPolicy`, noise-free.  The law at each sample is the one
+implementation, :func:`lqrtree.kernels.policy.law` (its oracle: the numpy
+:class:`lqrtree.closedloop.Tracker`, which the tests hold these rollouts to).
 
-Each loop in turn, step by step, in the numpy code's arithmetic and order:
-the policy's call (an impact seen in the state stream: the expected one re-synchronises the clock
-at the post-impact piece, estimated from the guard's rate; an unexpected one looks the state up
-and enters the funnel found at its refined clock; hand-overs at the ends of pieces; the TVLQR
-input, the nominal input fed forward half a sample), then one RK4 step with the strike searched
-(Illinois) and the reset applied, and a fallen loop frozen.  Trees without impacts (the
-cart-pole's) have their own loop below, which hands the rare step at which a loop looks up again
-back to numpy.  Both are templates (:func:`lqrtree.kernels.core.template`): each model's
-generated module (:mod:`lqrtree.kernels.generate`) compiles them on its own functions.
+A walker's loops that never look up again on their own (the verifiers' impact checks, the cycle's
+basin, entry by simulation's test rollouts), each in turn, step by step: an impact seen in the
+state stream (the expected one's instant estimated from the guard's rate, handed to the law; an
+unexpected one looks the state up and enters the funnel found at its refined clock), the law,
+then one RK4 step with the strike searched (Illinois) and the reset applied, a fallen loop frozen.
+Trees without impacts (the cart-pole's) have their own loop below, which hands the rare step at
+which a loop looks up again back to numpy.  Both are templates (:func:`lqrtree.kernels.core.template`):
+each model's generated module (:mod:`lqrtree.kernels.generate`) compiles them on its own functions.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from ..systems.base import System
 from .core import jit, rk4_one, template
 from .generate import model_kernels
 from .model import active_one, f_one, fallen_one, guard_one, guard_rate_one, reset_one, seen_one
-from .policy import TrackingArrays, batch_law, deviation, law, lookup_arrays, lookup_one
+from .policy import batch_law, deviation, law, lookup_arrays, lookup_one
 
 #: the methods a walker's compiled rollout stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "fallen", "impact_detected")
@@ -61,6 +61,27 @@ def step_hybrid(p, x, u, dt, xn, xc, xplus, k1, k2, k3, k4, y):
     return True, hi
 
 
+@template(models="hybrid", inline="always")
+def impact_time(p, xp, up, tp, t, xdot):
+    """Tracker.impact_time of one loop: the guard of its last pre-impact sample (tp, xp, input up)
+    over the guard's rate, clipped to the sample interval [tp, t]."""
+    f_one(p, xp, up, xdot)
+    rate = guard_rate_one(p, xp, xdot)
+    g = guard_one(p, xp)
+    dti = -g / rate if rate < 0 else t - tp
+    return min(max(tp + dti, tp), t)
+
+
+@template(inline="always")
+def bad_one(p, x):
+    """simulation.freeze_falls's test of one state: a fall, or a coordinate not finite."""
+    bad = fallen_one(p, x)
+    for j in range(x.shape[0]):
+        if not np.isfinite(x[j]):
+            bad = True
+    return bad
+
+
 @jit(inline="always")
 def entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d):
     """BatchPolicy.entry_clock of a walker's state x on flat row r: two Newton steps along the
@@ -87,10 +108,10 @@ def entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d):
 
 
 @template(models="hybrid")
-def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, steps, lead,
-                    resync, freeze, pint, pflt, rows, sysv, imp, fpiece, ft,
-                    lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost,
-                    xs, us, impacts, fallen, itimes, nimp):
+def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, steps, lead, freeze,
+                   pint, pflt, rows, sysv, imp, fpiece, ft,
+                   lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost,
+                   xs, us, impacts, fallen, itimes, nimp):
     B, n = X.shape
     m = us.shape[2]
     x, xn, xc, xplus = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -104,23 +125,13 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
         fell = False
         for k in range(steps):
             t = t0 + dt * k
-            # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry)
-            enter = False
+            # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry): an expected
+            # impact seen in the state stream re-synchronises the clock (law), an unexpected one
+            # enters the funnel looked up
+            t_imp, enter = np.nan, False
             if kn and seen_one(p, xprev[i], x):
                 if imp[pc]:
-                    # _impact_time: the last pre-impact sample's guard over its rate, input held
-                    f_one(p, xprev[i], uprev[i], k1)
-                    rate = guard_rate_one(p, xprev[i], k1)
-                    g = guard_one(p, xprev[i])
-                    dti = -g / rate if rate < 0 else t - tp
-                    t_imp = min(max(tp + dti, tp), t)
-                    pn = pint[pc, 2]
-                    if resync:
-                        off = pflt[pn, 0] - t_imp
-                    else:
-                        late = (t_imp + off) - pflt[pc, 1]
-                        off = pflt[pn, 0] + late - t_imp
-                    pc = pn
+                    t_imp = impact_time(p, xprev[i], uprev[i], tp, t, k1)
                 else:
                     enter = True
             hold = max(t - tp, 0.0) if kn else 0.0
@@ -131,7 +142,7 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 r = lookup_one(x, lx0, lhw, lS, lrho, ltgo, allowed, out_allowed, wrap, by_cost)
                 pc = fpiece[r]
                 off = entry_clock(x, r, fpiece, ft, pint, pflt, rows, sysv, d) - t
-            pc, off, _ = law(t, x, pc, off, True, np.inf, True, lead * hold, pint, pflt, rows, sysv, d, u)
+            pc, off, _ = law(t, x, pc, off, t_imp, True, np.inf, lead * hold, pint, pflt, rows, sysv, d, u)
             for j in range(m):
                 uprev[i, j] = u[j]
                 us[i, k, j] = u[j]
@@ -141,10 +152,7 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 impacts[i] += 1
                 itimes[i, nimp[i]] = t + frac * dt
                 nimp[i] += 1
-            bad = fallen_one(p, xn)
-            for j in range(n):
-                if not np.isfinite(xn[j]):
-                    bad = True
+            bad = bad_one(p, xn)
             if not (freeze and (bad or fell)):
                 for j in range(n):
                     x[j] = xn[j]
@@ -168,21 +176,22 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 us[i, steps, j] = us[i, steps - 1, j]
 
 
-def walker_rollout_kernel(tr):
-    """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze) ->
+def walker_rollout_kernel(tr, arrays):
+    """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze) ->
     (T, xs, us, impacts, fallen, impact_times)`` (``lead``: the feed-forward fraction of a sample;
-    ``resync``: an impact restarts the clock; ``freeze``: a fallen loop stays put) for a hybrid
-    model's own dynamics on the chain of the tracker ``tr``, updating the loops' piece, offset,
-    x_prev, t_prev and u_prev in place; None where numba is off or the model is not all derived."""
+    ``freeze``: a fallen loop stays put) for a hybrid model's own dynamics on the chain of the
+    tracker ``tr`` (its :class:`TrackingArrays` ``arrays``: a system with the base wrap and
+    saturation), updating the loops' piece, offset, x_prev, t_prev and u_prev in place; None where
+    numba is off or the model is not all derived."""
     sys = tr.sys
     mk = model_kernels(sys, *_WALKER_METHODS) if sys.hybrid else None
-    if mk is None or type(sys).wrap is not System.wrap or type(sys).saturate is not System.saturate:
+    if mk is None:
         return None
     fl, p = tr.fl, sys.parameter_vector
     c = np.ascontiguousarray
-    fixed = (*TrackingArrays.of(tr), c(tr.impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + lookup_arrays(tr)
+    fixed = (*arrays, c(tr.impact, bool), c(fl.piece, np.int64), c(fl.t, float)) + lookup_arrays(tr)
 
-    def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, resync, freeze=True):
+    def run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze=True):
         X = c(X, float)
         B, n = X.shape
         steps = int(round(duration / dt))
@@ -192,7 +201,7 @@ def walker_rollout_kernel(tr):
         impacts, fallen = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         itimes, nimp = np.empty((B, max(steps, 1))), np.zeros(B, dtype=np.int64)
         mk.walker_rollout(p, X, piece, offset, x_prev, t_prev, u_prev, known, float(t0), float(dt),
-                          steps, float(lead), bool(resync), bool(freeze), *fixed,
+                          steps, float(lead), bool(freeze), *fixed,
                           xs, us, impacts, fallen, itimes, nimp)
         T = t0 + dt * np.arange(steps + 1)
         times = [itimes[b, :nimp[b]].tolist() for b in range(B)]
@@ -237,10 +246,7 @@ def fixed_point_rollout(p, k, steps, dt, T, xs, us, fallen, stop_on_fall, piece,
             for j in range(u.shape[1]):
                 us[b, k, j] = u[b, j]
             rk4_one(p, X[b], u[b], dt, xn, k1, k2, k3, k4, y)
-            bad = fallen_one(p, xn)
-            for i in range(n):
-                if not np.isfinite(xn[i]):
-                    bad = True
+            bad = bad_one(p, xn)
             if stop_on_fall and (bad or fallen[b]):
                 for i in range(n):
                     xn[i] = xs[b, k, i]
