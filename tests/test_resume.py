@@ -107,12 +107,16 @@ def _umask():
 
 
 def test_a_build_cut_by_its_time_limit_resumes_to_the_same_tree(uninterrupted, tmp_path):
-    out = tmp_path / "cut"
     whole = json.loads((uninterrupted / "report.json").read_text())
-    # a third of the uninterrupted build's time (measured under the same load) cuts it mid-way
-    res = _run(ARGS + ["--out", str(out), "--time-limit", f"{max(1.0, whole['wall_time_s'] / 3):.2f}"])
-    assert res.returncode == 0, res.stderr
-    cut = json.loads((out / "report.json").read_text())
+    # a third of the uninterrupted build's time cuts it mid-way, unless the machine's load was
+    # heavier then than now: then a sixth, a twelfth (the build takes a few seconds)
+    for k, share in enumerate((3, 6, 12)):
+        out = tmp_path / f"cut{k}"
+        res = _run(ARGS + ["--out", str(out), "--time-limit", f"{max(1.0, whole['wall_time_s'] / share):.2f}"])
+        assert res.returncode == 0, res.stderr
+        cut = json.loads((out / "report.json").read_text())
+        if not cut["converged"]:
+            break
     assert not cut["converged"] and cut["samples"] < whole["samples"]
     res = _run(ARGS + ["--out", str(out), "--resume"])          # no limit this time
     assert res.returncode == 0, res.stderr
