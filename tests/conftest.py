@@ -1,4 +1,8 @@
+"""The tests, one folder per layer of the package (systems, trajopt, control, closedloop, funnels,
+goal, planner, parallel, policy, files, cli) and one for the benchmarks' own code; the helpers
+they share (drake_walker.py, killing.py) sit here."""
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -7,6 +11,8 @@ from lqrtree.planner import build
 from lqrtree.systems import Pendulum, get_system
 from lqrtree.planner import build_options
 
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))      # drake_walker, killing
 
 #: the modules that share the walker's goal (a session fixture)
 _WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees",

@@ -1,7 +1,7 @@
 """The same seeds give the same trees as the code before the layout move (issue 21) and before the
 walker's variants retired (issue 31): digests of the tree files that 90638c0 (fixed points,
 the walker's sampling tree) and fbf3f5f (the walker's simulation and fitted trees) built, seed by
-seed, kept in tests/data/reference_trees.json."""
+seed, kept beside this file in reference_trees.json."""
 import json
 import os
 
@@ -12,7 +12,7 @@ from lqrtree.planner import build_options
 from lqrtree.planner import build
 from lqrtree.systems import get_system
 
-REFERENCE = os.path.join(os.path.dirname(__file__), "data", "reference_trees.json")
+REFERENCE = os.path.join(os.path.dirname(__file__), "reference_trees.json")
 
 
 def digest(path: str) -> dict:

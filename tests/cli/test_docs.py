@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parent.parent.parent
 
 LINE_LIMITS = {"README.md": 160, "docs/walker.md": 250, "docs/results.md": 200}
 
