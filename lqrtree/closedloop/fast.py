@@ -8,7 +8,7 @@
   the whole rollout, impacts included, in one compiled loop.
 
 Each runs the law's compiled implementation (:func:`lqrtree.kernels.policy.law`), tested against
-the numpy :class:`~lqrtree.closedloop.tracking.Tracker` (tests/test_kernels.py, tests/test_policy.py);
+the numpy :class:`~lqrtree.closedloop.tracking.Tracker` (tests/closedloop/test_kernels.py, tests/policy/test_policy.py);
 None where numba is off or the system is not one the kernels compile.
 """
 from __future__ import annotations

@@ -19,8 +19,8 @@
 
 For the few states of a strike search, a verifier's rollout or a single loop, numpy's per-call
 overhead is nearly all of the time.  The kernels do one state at a time in the same arithmetic,
-in the same order, as the numpy code they stand for (``tests/test_kernels.py`` and
-``tests/test_policy.py`` hold them to it).
+in the same order, as the numpy code they stand for (``tests/closedloop/test_kernels.py`` and
+``tests/policy/test_policy.py`` hold them to it).
 
 numba is a dependency (pyproject.toml); where it cannot be imported, or ``LQRTREE_NUMBA=0``, or
 the system is not a model defined through :class:`lqrtree.systems.Model` (or a subclass replaced a

@@ -12,7 +12,7 @@ Manipulator equations ``M(q) qdd + bias(q, qd) = B u``, B = [0, 1]:
             + g (m1 lc1 + m2 l1) sin(theta1) + g m2 lc2 sin(theta1 + theta2) + b1 thd1,
             k sin(theta2) thd1^2 + g m2 lc2 sin(theta1 + theta2) + b2 thd2]
 
-(Drake's ``AcrobotPlant::DoCalcTimeDerivatives``; tests/test_acrobot.py holds the model to it.)
+(Drake's ``AcrobotPlant::DoCalcTimeDerivatives``; tests/systems/test_acrobot.py holds the model to it.)
 The goal is upright, theta1 = pi, theta2 = 0; the elbow torque is limited to +-20 N m (SPEC §2).
 Planning defaults, each measured (docs/systems.md): Drake's LQR weights (others change little),
 the cart-pole's collocation at 21 knots, certified funnels (``sampling``) with entry by simulation

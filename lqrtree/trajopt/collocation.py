@@ -230,7 +230,7 @@ def _collocate(sys, x_start, x_end, impacts, periodic, options, rng, guess, extr
             so.SetOption(solver.solver_id(), "Major optimality tolerance", opt.optimality_tolerance)
             so.SetOption(solver.solver_id(), "Hessian updates", opt.hessian_updates)
             # no finite-difference check of the derivatives at the first point (one evaluation
-            # of ~60 at 21 knots): they are exact, and tests/test_trajopt.py checks them
+            # of ~60 at 21 knots): they are exact, and tests/trajopt/test_trajopt.py checks them
             so.SetOption(solver.solver_id(), "Verify level", -1)
         else:
             so.SetOption(solver.solver_id(), "max_iter", opt.ipopt_iterations)
