@@ -17,8 +17,10 @@ class BuildProgress:
 
     def update(self, rep, streak: int, max_iter: int) -> None:
         self.bar.n = min(streak, max_iter)
-        self.bar.set_postfix_str(f"samples {rep.samples}, nodes {rep.nodes}, failed {rep.samples_failed}",
-                                 refresh=False)
+        br = rep.branch_rate(max_iter=max_iter)
+        self.bar.set_postfix_str(f"samples {rep.samples}, nodes {rep.nodes}, failed {rep.samples_failed}, "
+                                 f"branches {100 * br['rate']:.0f}% of the last {br['window']} "
+                                 f"(<= {100 * br['upper_95']:.0f}%)", refresh=False)
         self.bar.refresh()
 
     def close(self) -> None:

@@ -75,13 +75,24 @@ class BuildReport:
     certificate: str = ""
     build_options: dict = field(default_factory=dict)
 
-    def branch_rate(self, window: int = BRANCH_WINDOW) -> dict:
+    def branch_rate(self, window: int = BRANCH_WINDOW, max_iter: int | None = None) -> dict:
         """SPEC §3's ``branch_rate``: the share of the last ``window`` samples (all, where fewer)
-        that added a branch, with its one-sided 95 % Clopper-Pearson upper bound."""
+        that added a branch, with its one-sided 95 % Clopper-Pearson upper bound; and
+        ``samples_to_converge``: the expected samples until ``max_iter`` (the build's MAXITER)
+        consecutive ones add none, were every sample to add a branch at that rate independently,
+        (1 - q^N) / (p q^N) with q = 1 - p (None where it exceeds 1e15, the rule out of reach)."""
         w = min(int(window), self.samples)
         k = sum(1 for s in self.nodes_added_at if s > self.samples - w)
         upper = 1.0 if w == 0 or k == w else float(beta.ppf(0.95, k + 1, w - k))
-        return {"window": w, "rate": k / w if w else 0.0, "upper_95": upper}
+        p = k / w if w else 0.0
+        n = int(self.build_options.get("max_iter", BRANCH_WINDOW) if max_iter is None else max_iter)
+        to_go = None
+        if w and p == 0.0:
+            to_go = 0.0
+        elif p < 1.0 and n * -np.log1p(-p) < np.log(1e15 * p):
+            qn = (1.0 - p) ** n
+            to_go = float((1.0 - qn) / (p * qn))
+        return {"window": w, "rate": p, "upper_95": upper, "samples_to_converge": to_go}
 
     def to_json(self) -> dict:
         return dict(asdict(self), branch_rate=self.branch_rate())
