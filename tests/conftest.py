@@ -16,7 +16,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))      # drake_walk
 
 #: the modules that share the walker's goal (a session fixture)
 _WALKER_MODULES = {"test_compass_gait_tree", "test_compass_gait_cycle", "test_same_trees",
-                   "test_fitted_funnels"}
+                   "test_fitted_funnels", "test_entry"}
 
 
 def pytest_collection_modifyitems(config, items):

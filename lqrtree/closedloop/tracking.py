@@ -83,7 +83,7 @@ class Tracker:
         self.fast = CompiledPaths(self)
 
     # ---- state --------------------------------------------------------------------------
-    _STATE = ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "committed", "chosen")
+    _STATE = ("piece", "offset", "x_prev", "t_prev", "u_prev", "last_lookup", "committed", "chosen", "recheck")
 
     def reset(self, batch: int = 1) -> None:
         self.piece = np.full(batch, -1)
@@ -94,6 +94,7 @@ class Tracker:
         self.last_lookup = np.full(batch, -np.inf)
         self.committed = np.zeros(batch, dtype=bool)
         self.chosen = np.zeros(batch, dtype=bool)
+        self.recheck = np.full(batch, np.inf)
 
     def select(self, keep: np.ndarray) -> None:
         """Keep only the closed loops ``keep`` (a mask or indices), in that order."""
@@ -155,6 +156,11 @@ class Tracker:
         d = self.sys.wrap(X - self.fl.x0[r])
         return np.einsum("bi,bij,bj->b", d, self.fl.form[r], d) <= self.fl.rho[r]
 
+    def held(self, X: np.ndarray):
+        """Per state its look-up's row (compiled) and whether it holds it (as ``tree.contains``)."""
+        r = np.array([self.lookup(x[None])[0] for x in X], dtype=int)
+        return r, self.holds(X, r) & self.sys.admissible(X)
+
     def enter_rows(self, X: np.ndarray, t: float, chosen: np.ndarray, rows: np.ndarray | None = None):
         """Rows for loops entering at time t, whether each stays on its chain from now on (no
         re-look-up), and whether its chain was chosen by the ``chooser``.  ``chosen``: loops
@@ -179,6 +185,8 @@ class Tracker:
             at = t[idx] == tk
             r[at], self.committed[idx[at]], self.chosen[idx[at]] = self.enter_rows(
                 X[idx[at]], float(tk), self.chosen[idx[at]])
+        fresh = self.chosen[idx] & np.isinf(self.recheck[idx])        # chosen now: checks from now on
+        self.recheck[idx[fresh]] = t[idx[fresh]] + getattr(self.chooser, "recheck_s", np.inf)
         self.piece[idx] = self.fl.piece[r]
         self.offset[idx] = self.entry_clock(X[idx], r) - t[idx]
 
@@ -199,6 +207,17 @@ class Tracker:
             step = np.einsum("bi,bij,bj->b", xd, S, d) / np.maximum(np.einsum("bi,bij,bj->b", xd, S, xd), 1e-12)
             tau = np.clip(tau + np.clip(step, -self.h[p], self.h[p]), self.t0[p], self.tf[p])
         return tau
+
+    def _recheck(self, t, X: np.ndarray) -> None:
+        """Every ``chooser.recheck_s`` from its choice, a loop off the goal's pieces in a funnel
+        (:meth:`held`) is entered afresh."""
+        due = np.nonzero(t >= self.recheck - 0.5 * self.sys.control_dt)[0]
+        self.recheck[due] += self.chooser.recheck_s if len(due) else 0.0
+        due = due[~self.goal_piece[self.piece[due]]]
+        if len(due):
+            j = due[self.held(X[due])[1]]
+            self.piece[j], self.x_prev[j], self.recheck[j], self.last_lookup[j] = -1, np.nan, np.inf, -np.inf
+            self.chosen[j] = self.committed[j] = False
 
     def _reenter(self, outside: np.ndarray, t, X: np.ndarray) -> np.ndarray:
         """The loops outside their funnel (V > (1 + margin) rho) that look again and switch to
@@ -267,6 +286,7 @@ class Tracker:
         t = np.broadcast_to(np.asarray(t, float), (len(X),)).copy()
         if self.fast.fixed_point is not None:
             return self.fast.call_fixed_point(t, np.ascontiguousarray(X))
+        self._recheck(t, X)
         new = self.piece < 0
         if self.hybrid and not new.all():
             # an impact seen in the state stream: the expected one starts the next piece at its

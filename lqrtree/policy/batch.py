@@ -37,8 +37,3 @@ class BatchPolicy(Tracker):
         chooser = EntryBySimulation(entry_options(tree)) if self.entry else None
         super().__init__(tree, root_only=root_only, relookup=relookup, relookup_margin=relookup_margin,
                          chooser=chooser)
-        self.tree = tree
-
-    @property
-    def entry_options(self) -> EntryOptions | None:
-        return None if self.chooser is None else self.chooser.options

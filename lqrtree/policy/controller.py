@@ -39,6 +39,7 @@ class TreeController:
         self._last_lookup = -np.inf
         self._committed = False
         self._chosen = False
+        self._recheck = np.inf
         self._looked = None
 
     def _lookup(self, x: np.ndarray) -> np.ndarray:
@@ -54,6 +55,7 @@ class TreeController:
         r, commit, chosen = b.enter_rows(x[None], t, np.array([self._chosen]), rows.copy())
         self._p = int(b.fl.piece[r[0]])
         self._offset = float(b.entry_clock(x[None], r)[0]) - t
+        self._recheck = t + b.chooser.recheck_s if chosen[0] and not self._chosen else self._recheck
         self._committed, self._chosen = bool(commit[0]), bool(chosen[0])
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
@@ -64,6 +66,11 @@ class TreeController:
         if self._step is None:
             return self._b(t, x[None])[0]
         b = self._b
+        if t >= self._recheck - 0.5 * b.sys.control_dt:        # Tracker._recheck of this loop
+            self._recheck += b.chooser.recheck_s
+            if not b.goal_piece[self._p] and b.holds(x[None], self._lookup(x))[0] and b.sys.admissible(x[None])[0]:
+                self._p, self._x_prev, self._recheck, self._last_lookup, self._chosen, self._committed = \
+                    -1, None, np.inf, -np.inf, False, False
         hold, t_imp = 0.0, np.nan
         if b.hybrid:
             if self._x_prev is not None:

@@ -1,18 +1,12 @@
 """Entry by simulation: which funnel a state that no funnel holds should follow.
 
-A state outside every funnel has no certificate; the plain policy follows the funnel of least
-V/rho and hopes.  Here the policy rolls its candidates out on the model: its K nearest pieces,
-each entered at its row of least V/rho and a little earlier and later, each run under the tree's
-own controllers down its chain without re-look-ups.  It follows the first candidate whose rollout
-enters the goal's funnel (the walker's gait basin, or a fixed point's funnel) without a fall; if
-none does, the nearest.  The loop then stays on that
-chain (no re-look-up), as its test rollout did, so that without noise it repeats it.
-
-What this buys is a per-state check by simulation on the model, not a funnel: ``tree.contains``
-and the in-funnel fraction are unchanged, and the choice is only as good as the model.  Why: the
-walker's certified funnels hold ~1 % of its region while the tree's controllers recover far more
-of it from states outside them (docs/walker.md, "Entry by simulation").
-"""
+The policy rolls its candidates out on the model (its K nearest pieces, each entered at its row of
+least V/rho and a little earlier and later, run under the tree's controllers down its chain without
+re-look-ups, checked every ``check_s``) and follows the first found in the goal's funnel (gait basin,
+fixed point's funnel) or, on a walker's certified tree, in a funnel of its piece that the tree claims
+(:func:`on_own_piece`); else the nearest.  The loop keeps to that chain as its rollout did, and at the
+same checks the policy enters it afresh into a funnel that claims it (Tracker._recheck), whose
+certificate then promises the goal.  Not a funnel: ``tree.contains`` is unchanged (docs/walker.md)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,15 +21,13 @@ from ..closedloop.tracking import Tracker
 class EntryOptions:
     """Settings of :func:`choose` (documented defaults)."""
 
-    #: candidate pieces per state (the least V/rho row of each piece, nearest first; the count is
-    #: measured in docs/walker.md, "Entry by simulation")
+    #: candidate pieces per state (the least V/rho row of each, nearest first: docs/walker.md)
     candidates: int = 256
     #: each candidate is also tried entered this much earlier or later along its piece [s]
-    #: (the row of least V/rho is not always the entry time that works)
     shifts_s: tuple = (-0.15, 0.15)
-    #: the rollouts are checked for the goal's funnel this often [s]
+    #: the rollouts are checked for a verdict this often [s]
     check_s: float = 0.25
-    #: a candidate fails unless it is in the goal's funnel by its row's time to go plus this [s]
+    #: a candidate fails without a verdict by its row's time to go plus this [s]
     slack_s: float = 4.0
     #: at most this many closed loops at once (memory: each chunk stores its states)
     batch: int = 8192
@@ -64,27 +56,43 @@ def candidates(policy, X: np.ndarray, k: int, shifts_s=()) -> np.ndarray:
     return np.stack([out] + moved, axis=2).reshape(len(X), -1)
 
 
-def _in_goal(policy, t: float, X: np.ndarray) -> np.ndarray:
-    """Loops on a goal piece and inside its funnel: a walker's basin at the cycle's time that
-    fits the state best (a loop that walks into the gait a few ms off its clock is in the basin,
-    and each strike resets that clock), a fixed point's funnel at the loop's own clock."""
-    on = policy.goal_piece[policy.piece]
-    if not policy.chain.pieces[0].stationary:
-        out = np.zeros(len(X), dtype=bool)
-        if on.any():
-            out[on] = policy.chain.goal.holds(policy.sys, X[on], "basin")
+def on_own_piece(policy, X: np.ndarray, piece: np.ndarray) -> np.ndarray:
+    """Whether a funnel slice of its own piece, at any of its rows, holds each loop's state."""
+    fl, n = policy.fl, np.diff(policy.fl.offsets)[piece]
+    s = np.repeat(np.arange(len(X)), n)
+    r = np.repeat(fl.offsets[piece] - np.cumsum(n) + n, n) + np.arange(n.sum())
+    d = policy.sys.wrap(X[s] - fl.x0[r])
+    box = np.all(np.abs(d) <= fl.hw[r], axis=1) & (fl.rho[r] > 0)
+    s, r, d = s[box], r[box], d[box]
+    out = np.zeros(len(X), dtype=bool)
+    out[s[np.einsum("bi,bij,bj->b", d, fl.form[r], d) <= fl.rho[r]]] = True
+    return out
+
+
+def _verdict(policy, inner: Tracker, funnels: bool, t: float, X: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """The ``alive`` loops of ``inner`` at time t off the goal's pieces in their piece's funnel (and
+    Tracker.held: ``policy`` enters them there), or on one in its funnel (a walker's basin at the
+    cycle's time that fits best: each strike resets the clock; a fixed point's at its own clock)."""
+    on = inner.goal_piece[inner.piece] & alive
+    out = np.zeros(len(X), dtype=bool)
+    if funnels and (alive & ~on).any():
+        i = np.nonzero(alive & ~on)[0]
+        i = i[on_own_piece(policy, X[i], inner.piece[i])]
+        out[i] = policy.held(X[i])[1] if len(i) else False
+    if not inner.chain.pieces[0].stationary:
+        out[on] |= inner.chain.goal.holds(inner.sys, X[on], "basin") if on.any() else False
         return out
-    i0, i1, a, x0 = policy.nominal(t + policy.offset)
-    d = policy.sys.wrap(X - x0)
-    fl = policy.fl
-    rho = (1 - a) * fl.rho[i0] + a * fl.rho[i1]
-    return on & (np.einsum("bi,bij,bj->b", d, fl.form[i0], d) <= rho)
+    i0, i1, a, x0 = inner.nominal(t + inner.offset)
+    d, fl = inner.sys.wrap(X - x0), inner.fl
+    return out | on & (np.einsum("bi,bij,bj->b", d, fl.form[i0], d) <= (1 - a) * fl.rho[i0] + a * fl.rho[i1])
 
 
 class EntryBySimulation:
-    """The chooser a policy with entry by simulation hands its tracker
-    (:meth:`lqrtree.closedloop.tracking.Tracker.enter_rows`): :func:`choose` with ``options``,
-    its test rollouts under one tracker of the same chain without re-look-ups, made once."""
+    """The chooser a policy with entry by simulation hands its tracker (Tracker.enter_rows):
+    :func:`choose`, its rollouts under one tracker made once; on a walker's tree not falsified,
+    with verdicts at funnels (their pieces'), and the policy's recheck of its loops every ``recheck_s``."""
+
+    recheck_s = np.inf
 
     def __init__(self, options: EntryOptions | None = None):
         self.options = options or EntryOptions()
@@ -96,17 +104,19 @@ class EntryBySimulation:
         return self._inner
 
     def choose(self, policy, X: np.ndarray, t: float):
-        return choose(policy, X, t, self.options, self.rollout_tracker(policy))
+        funnels = policy.hybrid and not policy.by_cost
+        self.recheck_s = self.options.check_s if funnels else np.inf
+        return choose(policy, X, t, self.options, self.rollout_tracker(policy), funnels)
 
 
-def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None, inner: Tracker | None = None):
+def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None, inner: Tracker | None = None,
+           funnels: bool = False):
     """Rows for states X at time t (none held by a funnel) and whether each was checked by a
-    rollout into the goal.  ``policy``: the tracker asking; its rollouts run under ``inner`` (a
-    tracker of the same chain without re-look-ups; made here if not given)."""
+    rollout into the goal's funnel (``funnels``: or a funnel).  ``policy``: the tracker asking;
+    its rollouts run under ``inner`` (a tracker of the same chain without re-look-ups)."""
     opt = options or EntryOptions()
     inner = Tracker(policy.chain) if inner is None else inner
-    sys = policy.sys
-    fl = policy.fl
+    sys, fl = policy.sys, policy.fl
     C = candidates(policy, X, opt.candidates, opt.shifts_s)
     rows = C[:, 0].copy()
     found = np.zeros(len(X), dtype=bool)
@@ -129,7 +139,7 @@ def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None,
             roll = simulate(sys, inner, x, opt.check_s, sys.control_dt, t0=now)
             now += opt.check_s
             x = roll.x[:, -1]
-            done = _in_goal(inner, now, x) & ~roll.fallen
+            done = _verdict(policy, inner, funnels, now, x, ~roll.fallen)
             if done.any():
                 np.minimum.at(best, owner[live[done]], rank[live[done]])
             settled = best[owner[live]] < k
