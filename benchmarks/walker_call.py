@@ -27,8 +27,15 @@ def stats(a) -> dict:
     a = np.asarray(a) * 1e3
     if not len(a):
         return {"calls": 0}
-    return {"calls": int(len(a)), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max())}
+    return {"calls": int(len(a)), "median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+def region_groups(tree, states: int, seed: int) -> dict:
+    """The first ``states`` states of a 4000-state region draw in the tree's funnels, and in none."""
+    X = region_states(tree.system, 4000, seed)
+    held = np.array([tree.contains(x) for x in X])
+    return {"in_funnel": X[held][:states], "no_funnel": X[~held][:states]}
 
 
 def measure(tree, X: np.ndarray, entry: bool, seconds: float) -> dict:
@@ -61,11 +68,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     tree = load(a.tree)
-    sys_ = tree.system
-    X = region_states(sys_, 4000, a.seed)
-    held = np.array([tree.contains(x) for x in X])
-    groups = {"in_funnel": X[held][: a.states], "no_funnel": X[~held][: a.states]}
-    tree.controller(entry=True)(0.0, X[0])           # compile the kernels before timing
+    groups = region_groups(tree, a.states, a.seed)
+    tree.controller(entry=True)(0.0, groups["no_funnel"][0])     # compile the kernels before timing
     out = {"tree": a.tree, "nodes": tree.n_nodes, "seconds": a.seconds, "commit": git_rev(), "machine": machine()}
     for rule, entry in (("simulation", True), ("nearest", False)):
         for kind, Xg in groups.items():
