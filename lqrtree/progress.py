@@ -16,6 +16,8 @@ class BuildProgress:
                         bar_format="{desc}: {bar} {n_fmt}/{total_fmt} consecutive | {postfix} [{elapsed}]")
 
     def update(self, rep, streak: int, max_iter: int) -> None:
+        if self.bar.disable:             # --quiet: nothing to show, nothing to compute
+            return
         self.bar.n = min(streak, max_iter)
         br = rep.branch_rate(max_iter=max_iter)
         self.bar.set_postfix_str(f"samples {rep.samples}, nodes {rep.nodes}, failed {rep.samples_failed}, "

@@ -9,8 +9,7 @@ from dataclasses import asdict, dataclass, field
 from enum import Enum
 
 from ..control.tvlqr import JUMPS
-from ..funnels.fitted import FittedOptions
-from ..funnels.options import VerifierOptions
+from ..funnels.options import FittedOptions, VerifierOptions
 from ..funnels.verifiers import get_verifier
 from ..policy.entry import EntryOptions
 from ..trajopt import CollocationOptions
@@ -110,7 +109,7 @@ class BuildOptions:
         if isinstance(self.walker, dict):
             self.walker = WalkerOptions(**self.walker)
         if isinstance(self.entry, dict):
-            self.entry = EntryOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.entry.items()})
+            self.entry = EntryOptions.from_json(self.entry)
         if self.jump not in JUMPS:
             raise ValueError(f"unknown jump {self.jump!r} (choose from {', '.join(JUMPS)})")
         for name in ("max_iter", "max_samples", "max_nodes", "workers", "substeps", "falsify_block"):
@@ -124,13 +123,18 @@ class BuildOptions:
 
     def check(self, system) -> None:
         """The options that ``system`` cannot use are a ValueError (nothing falls through)."""
-        if self.funnels == Funnels.FITTED and not system.hybrid:
-            raise ValueError(f"fitted funnels are for limit-cycle goals; {system.name} has a fixed "
-                             "point (choose funnels 'riccati')")
+        check_funnels(system, self.funnels)
 
     def to_json(self) -> dict:
         """Plain JSON types (as a tree file and report.json read back)."""
         return json.loads(json.dumps(dict(asdict(self), funnels=self.funnels.value)))
+
+
+def check_funnels(system, funnels) -> None:
+    """Fitted funnels on a system with a fixed point are a ValueError."""
+    if Funnels.of("funnels", funnels) == Funnels.FITTED and not system.hybrid:
+        raise ValueError(f"fitted funnels are for limit-cycle goals; {system.name} has a fixed "
+                         "point (choose funnels 'riccati')")
 
 
 def window(opts: BuildOptions) -> int:
@@ -170,8 +174,8 @@ def build_options(system, verifier: str | None = None, funnels: str | None = Non
     if unknown:
         raise TypeError(f"unknown build option {unknown[0]!r}")
     verifier = verifier or system.default_verifier
-    if funnels is not None and Funnels.of("funnels", funnels) == Funnels.FITTED and not system.hybrid:
-        BuildOptions(funnels=funnels, verifier="simulation").check(system)
+    if funnels is not None:              # before the verifier's check: the system's words first
+        check_funnels(system, funnels)
     base = dict(getattr(system, "build_defaults", {}), verifier=verifier,
                 funnels=funnels or default_funnels(system, verifier),
                 collocation=CollocationOptions(**system.collocation_defaults),

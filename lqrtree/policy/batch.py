@@ -21,7 +21,7 @@ def entry_options(tree) -> EntryOptions:
     system's ``entry_defaults``."""
     recorded = tree.meta.get("build_options", {}).get("entry")     # checked by lqrtree.treefile
     if recorded:
-        return EntryOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
+        return EntryOptions.from_json(recorded)
     return EntryOptions(**tree.system.entry_defaults)
 
 

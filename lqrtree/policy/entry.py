@@ -40,6 +40,11 @@ class EntryOptions:
     #: at most this many closed loops at once (memory: each chunk stores its states)
     batch: int = 8192
 
+    @classmethod
+    def from_json(cls, d: dict) -> "EntryOptions":
+        """The settings as a tree file or report.json holds them (lists for tuples)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
 
 def candidates(policy, X: np.ndarray, k: int, shifts_s=()) -> np.ndarray:
     """(B, k' (1 + len(shifts_s))) rows for each state: the row of least V/rho of each of its k'
