@@ -18,8 +18,7 @@ a clock offset (its time on the piece is t + offset).  A call, given (t, X):
 
 This numpy class is the law's reference: the oracle the compiled implementation
 (:func:`lqrtree.kernels.policy.law`, chosen per tracker by :mod:`lqrtree.closedloop.fast`) is tested
-against, the law where numba is off, and the batched call of hybrid systems (whose impacts it sees
-by the system's numpy methods).
+against, and the law where numba is off or a system replaces a derived method.
 """
 from __future__ import annotations
 
@@ -73,7 +72,7 @@ class Tracker:
         # way into the core), and switching from it to branches hurt (docs/walker.md)
         self.stay = np.ascontiguousarray([p.node == 0 and not p.stationary for p in pieces], dtype=bool)
         #: branch funnels certified by rollouts that follow the branch's chain to the goal
-        #: (lqrtree.funnels.rollout): a loop that enters such a funnel stays on its chain, as
+        #: (lqrtree.funnels.fitted.succeeds): a loop that enters such a funnel stays on its chain, as
         #: the test rollouts did, instead of looking up again when it leaves the ellipsoids
         self.commit = chain.commit
         #: how states that no funnel holds choose their funnel (None: the nearest, least V/rho)
@@ -125,15 +124,6 @@ class Tracker:
         fl, allowed = self.fl, self.allowed
         if len(X) == 1 and self.fast.row is not None:
             return np.array([self.fast.row(X[0])])        # the same choice, compiled
-        if len(X) == 1:
-            # one state (the single-loop controller): the chain's box-prefiltered containment test
-            # touches only the rows whose bounding boxes hold it
-            cand = self.chain.containing(X[0])
-            cand = cand[allowed[cand]]
-            if len(cand):
-                v = self.chain.values(X[0], cand)
-                key = v if self.by_cost else fl.tgo[cand] + 1e-3 * v / fl.rho[cand]
-                return np.array([cand[np.argmin(key)]])
         rows = np.nonzero(allowed)[0]
         out = np.empty(len(X), dtype=int)
         chunk = max(1, 2_000_000 // max(len(rows), 1))
@@ -265,8 +255,8 @@ class Tracker:
     def __call__(self, t, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, float))
         t = np.broadcast_to(np.asarray(t, float), (len(X),)).copy()
-        if self.fast.fixed_point is not None:
-            return self.fast.call_fixed_point(t, np.ascontiguousarray(X))
+        if self.fast.batched:
+            return self.fast.call(t, np.ascontiguousarray(X))
         new = self.piece < 0
         if self.hybrid and not new.all():
             # an impact seen in the state stream: the expected one starts the next piece at its

@@ -31,7 +31,6 @@ from .certificate import Branch, Certificate, Stats
 from .geometry import boundary_points, ellipsoid_samples, region_scale
 from .levelset import fit_level
 from .options import FittedOptions
-from .rollout import succeeds
 
 #: the periods past a row's time to go after which a loop in a set the goal promises is judged by it
 BASIN_AFTER_PERIODS = 3.0
@@ -57,8 +56,19 @@ def _ball(rng, k: int, n: int, r_min: float, r_max: float) -> np.ndarray:
     return r[:, None] * d
 
 
+def succeeds(sub, X: np.ndarray, rows: np.ndarray, refine: bool = False) -> np.ndarray:
+    """The test behind every walker certificate by rollouts (Reist & Tedrake 2010's falsification
+    with the paper's end condition): each state, started on its row of ``sub`` (``refine``: its
+    clock refined along the flow, as the policy enters it there) and run under its tracking law
+    without re-look-ups, passes the evaluation's success test (states below the ground pass: no
+    funnel claims them)."""
+    sys = sub.system
+    roll = Tracker(sub).run(X, rows, sub.horizon(), refine=refine)
+    return sub.goal.success(sys, roll) | ~sys.admissible(X)
+
+
 def passes(sub, X: np.ndarray, rows: np.ndarray, branch_from: int | None = None) -> np.ndarray:
-    """:func:`lqrtree.funnels.rollout.succeeds` for states X on their rows of ``sub`` (entered as
+    """:func:`succeeds` for states X on their rows of ``sub`` (entered as
     the policy enters them), decided early where a certificate allows it:
 
     1. with ``branch_from`` (the first piece of the branch under test; the pieces before it are

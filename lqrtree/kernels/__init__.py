@@ -33,9 +33,9 @@ from .core import available
 from .generate import jacobians_kernel, model_kernels, reset_kernel, rk4_kernel
 from .policy import TrackingArrays, batch_law, control_one, lookup_kernel
 from .riccati import riccati_sweep
-from .rollout import fixed_point_rollout_kernel, walker_rollout_kernel
+from .rollout import walker_rollout_kernel, walker_seen_kernel
 from .verifier import sampling_kernel
 
 __all__ = ["available", "model_kernels", "TrackingArrays", "batch_law", "rk4_kernel", "jacobians_kernel", "reset_kernel", "control_one", "lookup_kernel",
            "hermite_simpson_defects", "hermite_simpson_midpoints", "riccati_sweep", "sampling_kernel",
-           "walker_rollout_kernel", "fixed_point_rollout_kernel"]
+           "walker_rollout_kernel", "walker_seen_kernel"]

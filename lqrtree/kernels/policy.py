@@ -1,9 +1,8 @@
 """The tracking law's implementation, compiled: the look-up of one state (:func:`lookup_one`) and
 the law of one loop at one sample (:func:`law`: the clock's restart at an expected impact,
 hand-overs, the feed-forward lead, the input), which every compiled path runs: the single-loop
-controller (:func:`control_one`, lqrtree.policy.TreeController), the batched call and rollouts of
-trees without impacts (:func:`batch_law`, lqrtree.kernels.rollout.fixed_point_rollout) and the
-walker's rollouts (lqrtree.kernels.rollout.walker_rollout).  The numpy
+controller (:func:`control_one`, lqrtree.policy.TreeController), the batched call (:func:`batch_law`)
+and the walker's rollouts (lqrtree.kernels.rollout.walker_rollout).  The numpy
 :class:`lqrtree.closedloop.tracking.Tracker` is its oracle (the tests hold these to its arithmetic)
 and the law where numba is off."""
 from __future__ import annotations
@@ -198,16 +197,17 @@ def control_one(t, x, p, offset, t_imp, limit, lead, pint, pflt, rows, sysv, u):
 
 
 @jit()
-def batch_law(t, X, piece, offset, hand_over, limit, pint, pflt, rows, sysv, outside):
-    """:func:`law` of each of B loops without impacts (Tracker.__call__ of a tree without them):
-    ``piece`` and ``offset`` updated in place, ``outside[b]`` set; returns u (B, m)."""
+def batch_law(t, X, piece, offset, t_imp, lead, hand_over, limit, pint, pflt, rows, sysv, outside):
+    """:func:`law` of each of B loops (Tracker.__call__ once impacts are seen and loops entered),
+    loop b's impact at ``t_imp[b]`` (NaN: none) and its lead ``lead[b]``: ``piece`` and ``offset``
+    updated in place, ``outside[b]`` set; returns u (B, m)."""
     B, n = X.shape
     m = (sysv.shape[0] - n) // 2
     u = np.empty((B, m))
     d = np.empty(n)
     for b in range(B):
-        piece[b], offset[b], outside[b] = law(t[b], X[b], piece[b], offset[b], np.nan, hand_over, limit, 0.0,
-                                              pint, pflt, rows, sysv, d, u[b])
+        piece[b], offset[b], outside[b] = law(t[b], X[b], piece[b], offset[b], t_imp[b], hand_over, limit,
+                                              lead[b], pint, pflt, rows, sysv, d, u[b])
     return u
 
 

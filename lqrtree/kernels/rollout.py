@@ -7,10 +7,10 @@ A walker's loops that never look up again on their own (the verifiers' impact ch
 basin, entry by simulation's test rollouts), each in turn, step by step: an impact seen in the
 state stream (the expected one's instant estimated from the guard's rate, handed to the law; an
 unexpected one looks the state up and enters the funnel found at its refined clock), the law,
-then one RK4 step with the strike searched (Illinois) and the reset applied, a fallen loop frozen.
-Trees without impacts (the cart-pole's) have their own loop below, which hands the rare step at
-which a loop looks up again back to numpy.  Both are templates (:func:`lqrtree.kernels.core.template`):
-each model's generated module (:mod:`lqrtree.kernels.generate`) compiles them on its own functions.
+then one RK4 step with the strike searched (Illinois) and the reset applied, a fallen loop frozen;
+and the strikes a walker's batched call sees (:func:`walker_seen`).  Templates
+(:func:`lqrtree.kernels.core.template`): each model's generated module (:mod:`lqrtree.kernels.generate`)
+compiles them on its own functions.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from ..systems.base import System
 from .core import jit, rk4_one, template
 from .generate import model_kernels
 from .model import active_one, f_one, fallen_one, guard_one, guard_rate_one, reset_one, seen_one
-from .policy import batch_law, deviation, law, lookup_arrays, lookup_one
+from .policy import deviation, law, lookup_arrays, lookup_one
 
 #: the methods a walker's compiled rollout stands for: a subclass that changes one runs in numpy
 _WALKER_METHODS = ("f", "guard", "guard_gradient", "guard_active", "reset", "fallen", "impact_detected")
@@ -176,6 +176,44 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
                 us[i, steps, j] = us[i, steps - 1, j]
 
 
+@template(models="hybrid")
+def walker_seen(p, t, X, piece, xprev, tprev, uprev, imp, new, t_imp, hold):
+    """Tracker.__call__'s first part for B walker loops, in its arithmetic: a strike seen between
+    a loop's last sample and this one sets ``t_imp`` (its instant; NaN: none) if its piece ends in
+    one, else makes the loop ``new`` (it looks up again); ``hold``: the time since the last sample
+    (0 for a loop's first); ``xprev`` and ``tprev`` become this sample."""
+    xdot = np.empty(X.shape[1])
+    for b in range(X.shape[0]):
+        known = np.isfinite(xprev[b]).all()
+        t_imp[b] = np.nan
+        if known and not new[b] and seen_one(p, xprev[b], X[b]):
+            if imp[piece[b]]:
+                t_imp[b] = impact_time(p, xprev[b], uprev[b], tprev[b], t[b], xdot)
+            else:
+                new[b] = True
+        hold[b] = max(t[b] - tprev[b], 0.0) if known else 0.0
+        xprev[b] = X[b]
+        tprev[b] = t[b]
+
+
+def walker_seen_kernel(tr):
+    """``seen(t, X, new) -> (t_imp, hold)`` (:func:`walker_seen` on the loops of the tracker
+    ``tr``: its x_prev and t_prev updated in place, ``new`` too), or None where numba is off or the
+    model is not all derived."""
+    sys = tr.sys
+    mk = model_kernels(sys, *_WALKER_METHODS) if sys.hybrid else None
+    if mk is None:
+        return None
+    p, imp = sys.parameter_vector, np.ascontiguousarray(tr.impact, bool)
+
+    def seen(t, X, new):
+        t_imp, hold = np.empty(len(X)), np.empty(len(X))
+        mk.walker_seen(p, t, X, tr.piece, tr.x_prev, tr.t_prev, tr.u_prev, imp, new, t_imp, hold)
+        return t_imp, hold
+
+    return seen
+
+
 def walker_rollout_kernel(tr, arrays):
     """``run(X, piece, offset, x_prev, t_prev, u_prev, t0, duration, dt, lead, freeze) ->
     (T, xs, us, impacts, fallen, impact_times)`` (``lead``: the feed-forward fraction of a sample;
@@ -206,68 +244,5 @@ def walker_rollout_kernel(tr, arrays):
         T = t0 + dt * np.arange(steps + 1)
         times = [itimes[b, :nimp[b]].tolist() for b in range(B)]
         return T, xs, us, impacts, fallen, times
-
-    return run
-
-
-# ---- trees without impacts (the cart-pole's) -----------------------------------------------
-# A cart-pole build tests its tree on blocks of samples by rollouts (planner._falsification_block):
-# ~6000 steps of the batch policy's call and one RK4 step each, 4.9 s of a 12 s build in the
-# parent between the workers' extensions (cProfile), the numpy per-step overhead nearly all of it.
-
-@template(models="smooth")
-def fixed_point_rollout(p, k, steps, dt, T, xs, us, fallen, stop_on_fall, piece, offset,
-                         relookup, last_lookup, period, stay, committed, limit, pint, pflt, rows, sysv):
-    """``simulation.simulate``'s steps k, k + 1, ... of a tree without impacts under
-    ``BatchPolicy._call_fixed_point`` (noise-free), in their arithmetic: the policy's compiled
-    call for every loop, then one RK4 step each, non-finite loops frozen.  Stops before finishing
-    the first step at which a loop would look up again (outside its funnel, its look-up period
-    passed, not staying or committed; the look-up is numpy's) and returns (that step, its inputs
-    so far, who is outside); (steps, ...) at the end.  ``piece``, ``offset``, ``xs``, ``us`` and
-    ``fallen`` are updated in place."""
-    B, n = xs.shape[0], xs.shape[2]
-    outside = np.empty(B, dtype=np.bool_)
-    t = np.empty(B)
-    X = np.empty((B, n))
-    xn = np.empty(n)
-    k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    u = np.zeros((B, (sysv.shape[0] - n) // 2))
-    while k < steps:
-        for b in range(B):
-            t[b] = T[k]
-            for i in range(n):
-                X[b, i] = xs[b, k, i]
-        u = batch_law(t, X, piece, offset, True, limit, pint, pflt, rows, sysv, outside)
-        if relookup:
-            for b in range(B):
-                if outside[b] and T[k] - last_lookup[b] >= period and not stay[piece[b]] and not committed[b]:
-                    return k, u, outside
-        for b in range(B):
-            for j in range(u.shape[1]):
-                us[b, k, j] = u[b, j]
-            rk4_one(p, X[b], u[b], dt, xn, k1, k2, k3, k4, y)
-            bad = bad_one(p, xn)
-            if stop_on_fall and (bad or fallen[b]):
-                for i in range(n):
-                    xn[i] = xs[b, k, i]
-            fallen[b] = fallen[b] or bad
-            for i in range(n):
-                xs[b, k + 1, i] = xn[i]
-        k += 1
-    return k, u, outside
-
-
-def fixed_point_rollout_kernel(sys):
-    """``run(k, steps, dt, T, xs, us, fallen, stop_on_fall, piece, offset, relookup, last_lookup,
-    period, stay, committed, limit, *tracking_arrays)`` for ``sys`` (:func:`fixed_point_rollout`),
-    or None: numba off, a hybrid model, or methods of the model replaced by a subclass."""
-    mk = None if sys.hybrid else model_kernels(sys, "f", "fallen") if type(sys).fallen is not System.fallen \
-        else model_kernels(sys, "f")
-    if mk is None:
-        return None
-    p = sys.parameter_vector
-
-    def run(k, steps, dt, T, xs, us, fallen, stop_on_fall, *rest):
-        return mk.fixed_point_rollout(p, k, steps, dt, T, xs, us, fallen, stop_on_fall, *rest)
 
     return run

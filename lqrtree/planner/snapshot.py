@@ -14,7 +14,7 @@ from ..tree import Tree
 class TreeLinks:
     """What a walker's extension follows along the tree: its flat rows (as :class:`FlatTree`) and,
     per piece, where it hands over (``next_piece``, ``next_index``) and whether by a strike; the
-    tree itself only for the rollout certificate (:mod:`lqrtree.funnels.rollout`), since every
+    tree itself only for the rollout certificate (:func:`lqrtree.funnels.fitted.succeeds`), since every
     extension's arguments are pickled to its worker."""
 
     tree: Tree | None

@@ -159,10 +159,10 @@ def test_compiled_walker_model_derivatives_are_the_numpy_ones():
         np.testing.assert_allclose(B, B2, rtol=0, atol=1e-12)
 
 
-def test_compiled_cart_pole_tree_rollouts_are_the_numpy_ones(monkeypatch):
+def test_compiled_cart_pole_tree_calls_are_the_numpy_ones(monkeypatch):
     # a cart-pole tree's closed loops from states in its funnels and in none (re-look-ups,
-    # hand-overs, saturation): the compiled rollout (kernels.fixed_point_rollout_kernel, which
-    # hands the steps with a re-look-up back to numpy) gives simulate's states, inputs and clocks
+    # hand-overs, saturation): the compiled calls (kernels.batch_law) give the numpy oracle's
+    # states, inputs and clocks
     from lqrtree.planner import build_options
     from lqrtree.funnels.geometry import ellipsoid_samples
     from lqrtree.planner import build
@@ -181,15 +181,16 @@ def test_compiled_cart_pole_tree_rollouts_are_the_numpy_ones(monkeypatch):
         roll = simulation.simulate(cp, pol, X0, 4.0, cp.control_dt)
         return pol, roll
     pf, fast = run()
-    assert pf.fast.fixed_point_run is not None
+    assert pf.fast.batched
     with monkeypatch.context() as m:
-        m.setattr(kernels, "fixed_point_rollout_kernel", lambda sys: None)
+        m.setattr(kernels, "available", lambda: False)
         ps, slow = run()
-    assert ps.fast.fixed_point_run is None
+    assert not ps.fast.batched
     assert np.isfinite(ps.last_lookup).sum() >= 5         # loops that looked up again on the way
     np.testing.assert_array_equal(fast.fallen, slow.fallen)
-    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fast.u, slow.u, rtol=0, atol=1e-12)
+    # (the law's Hermite nominal is summed in another order: 4 s of closed loop grow it to ~4e-12)
+    np.testing.assert_allclose(fast.x, slow.x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fast.u, slow.u, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(pf.piece, ps.piece)
     np.testing.assert_allclose(pf.offset, ps.offset, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(pf.last_lookup, ps.last_lookup)

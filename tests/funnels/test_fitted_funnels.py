@@ -9,7 +9,7 @@ from lqrtree.evaluation import region_states, rollouts, success
 from lqrtree.funnels.certificate import Branch
 from lqrtree.funnels.fitted import FittedOptions, fitted_basin, fitted_funnel, passes
 from lqrtree.funnels.geometry import ellipsoid_samples, region_scale
-from lqrtree.funnels.rollout import succeeds
+from lqrtree.funnels.fitted import succeeds
 from lqrtree.goal.cycle import CycleGoal
 from lqrtree.planner import build_options
 from lqrtree.systems import get_system

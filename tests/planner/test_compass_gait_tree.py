@@ -138,6 +138,28 @@ def test_small_walker_tree_round_trips_and_keeps_its_promise(small_tree, walker,
     assert ok.mean() >= 0.98
 
 
+def test_compiled_walker_policy_is_the_numpy_one(small_tree, walker, monkeypatch):
+    """The walker's batched call, compiled (strikes seen by the model's kernels, kernels.batch_law),
+    gives the numpy Tracker's inputs, strikes and falls: from region states (entries by
+    simulation, unexpected strikes, re-look-ups) and with noise (pushes out of funnels)."""
+    from lqrtree import kernels
+    from lqrtree.evaluation import rollouts
+    tree, _ = small_tree
+    X0 = walker.sample_states(walker.eval_region, np.random.default_rng(8), 12)
+    assert BatchPolicy(tree).fast.batched
+    fast = [rollouts(tree, X0, duration=1.5), rollouts(tree, X0, duration=1.5, sigma=0.3, seed=2)]
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "available", lambda: False)
+        assert not BatchPolicy(tree).fast.batched
+        slow = [rollouts(tree, X0, duration=1.5), rollouts(tree, X0, duration=1.5, sigma=0.3, seed=2)]
+    assert sum(r.impacts.sum() for r in fast) >= 12
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a.impacts, b.impacts)
+        np.testing.assert_array_equal(a.fallen, b.fallen)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-8)
+
+
 def test_a_foot_below_the_ground_is_in_no_funnel(small_tree, walker):
     """The ellipsoids of a pre-impact piece reach across the guard; the states beyond it (swing
     foot below the ground in front) cannot occur, and the tree claims none of them."""
