@@ -8,7 +8,7 @@ that the tree does not claim), each with a fresh ``tree.controller()`` and timed
 ``--before DIR`` the same measurement runs first in a subprocess on the package at DIR (e.g.
 ``git worktree add /tmp/base 36c71ea``), then on this checkout's.
 
-    .venv/bin/python benchmarks/entry_calls.py --tree DIR [--states 30] [--before /tmp/base]
+    .venv/bin/python benchmarks/entry_calls.py --tree DIR [--states 30] [--before /tmp/base] [--out NAME]
 """
 import argparse
 import json
@@ -63,6 +63,7 @@ def main():
     ap.add_argument("--states", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--before", default=None, help="the package's root to measure first (PYTHONPATH)")
+    ap.add_argument("--out", default="entry_calls.json", help="the result file's name in benchmarks/results/")
     ap.add_argument("--raw", action="store_true", help=argparse.SUPPRESS)     # the subprocess's JSON
     a = ap.parse_args()
     if a.raw:
@@ -81,7 +82,7 @@ def main():
     if a.before:
         ratio = out["before"]["first"]["median_ms"] / out["after"]["first"]["median_ms"]
         print(f"median first call {ratio:.1f}x shorter")
-    print("wrote", write_json("entry_calls.json", out))
+    print("wrote", write_json(a.out, out))
 
 
 if __name__ == "__main__":

@@ -223,7 +223,10 @@ def check_entry(entry) -> None:
         raise TreeFileError(f"the recorded entry shifts_s must be a list of at most 16 numbers, got {shifts!r:.40}")
     for v in shifts:
         number(v, "a recorded entry shift")
-    unknown = sorted(set(entry) - {"candidates", "batch", "check_s", "slack_s", "shifts_s"})
+    group = entry.get("group", 0)
+    if type(group) is not int or not 0 <= group <= 10 ** 7:
+        raise TreeFileError(f"the recorded entry group must be a whole number 0..10000000, got {group!r}")
+    unknown = sorted(set(entry) - {"candidates", "batch", "check_s", "slack_s", "shifts_s", "group"})
     if unknown:
         raise TreeFileError(f"the recorded entry has an unknown setting {unknown[0]!r}")
 

@@ -39,6 +39,10 @@ class EntryOptions:
     slack_s: float = 4.0
     #: at most this many closed loops at once (memory: each chunk stores its states)
     batch: int = 8192
+    #: candidates are rolled out in groups, nearest first, until one walks: this many pieces,
+    #: then each group twice the last (0: all at once); most states that walk do so from one of
+    #: their nearest few (docs/walker.md, "Entry by simulation")
+    group: int = 8
 
     @classmethod
     def from_json(cls, d: dict) -> "EntryOptions":
@@ -48,19 +52,24 @@ class EntryOptions:
 
 def candidates(policy, X: np.ndarray, k: int, shifts_s=()) -> np.ndarray:
     """(B, k' (1 + len(shifts_s))) rows for each state: the row of least V/rho of each of its k'
-    nearest pieces (k' = k, or the number of pieces with a funnel where the tree has fewer), each
-    followed by the rows ``shifts_s`` seconds along its piece (clamped to the piece)."""
+    nearest pieces (k' = k, or the number of pieces with a funnel where the tree has fewer; by
+    their least V/rho, ties to the earlier piece), each followed by the rows ``shifts_s`` seconds
+    along its piece (clamped to the piece)."""
     fl = policy.fl
     rows = np.nonzero(policy.allowed)[0]
     piece = fl.piece[rows]
-    k = min(k, len(np.unique(piece)))
+    starts = np.nonzero(np.r_[True, piece[1:] != piece[:-1]])[0]        # rows are piece by piece
+    k = min(k, len(starts))
     out = np.empty((len(X), k), dtype=int)
-    for i, x in enumerate(X):
-        d = policy.sys.wrap(x[None] - fl.x0[rows])
-        ratio = np.einsum("ki,kij,kj->k", d, fl.form[rows], d) / fl.rho[rows]
-        order = np.argsort(ratio, kind="stable")
-        _, first = np.unique(piece[order], return_index=True)
-        out[i] = rows[order[np.sort(first)][:k]]
+    for a in range(0, len(X), 64):
+        d = policy.sys.wrap(X[a:a + 64, None, :] - fl.x0[rows][None])
+        ratio = np.einsum("bki,kij,bkj->bk", d, fl.form[rows], d) / fl.rho[rows]
+        least = np.minimum.reduceat(ratio, starts, axis=1)
+        at = np.where(ratio == np.repeat(least, np.diff(np.r_[starts, len(rows)]), axis=1), np.arange(len(rows)),
+                      len(rows))
+        first = np.minimum.reduceat(at, starts, axis=1)
+        order = np.argsort(least, axis=1, kind="stable")[:, :k]
+        out[a:a + 64] = rows[np.take_along_axis(first, order, axis=1)]
     if not len(shifts_s):
         return out
     p = fl.piece[out]
@@ -106,15 +115,33 @@ class EntryBySimulation:
 
 def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None, inner: Tracker | None = None):
     """Rows for states X at time t (none held by a funnel) and whether each was checked by a
-    rollout into the goal.  ``policy``: the tracker asking; its rollouts run under ``inner`` (a
-    tracker of the same chain without re-look-ups; made here if not given)."""
+    rollout into the goal: the candidates in groups, nearest first, until one walks (the first
+    ``options.group`` pieces, then each group twice the last).  ``policy``: the tracker asking; its rollouts run under ``inner`` (a tracker
+    of the same chain without re-look-ups; made here if not given)."""
     opt = options or EntryOptions()
     inner = Tracker(policy.chain) if inner is None else inner
-    sys = policy.sys
-    fl = policy.fl
     C = candidates(policy, X, opt.candidates, opt.shifts_s)
     rows = C[:, 0].copy()
     found = np.zeros(len(X), dtype=bool)
+    width = C.shape[1] if opt.group <= 0 else opt.group * (1 + len(opt.shifts_s))
+    todo, g = np.arange(len(X)), 0
+    while g < C.shape[1]:
+        ok, picked = _first_walker(policy, inner, X[todo], C[todo, g:g + width], t, opt)
+        g, width = g + width, 2 * width
+        found[todo[ok]] = True
+        rows[todo[ok]] = picked[ok]
+        todo = todo[~ok]
+        if not len(todo):
+            break
+    return rows, found
+
+
+def _first_walker(policy, inner: Tracker, X: np.ndarray, C: np.ndarray, t: float, opt: EntryOptions):
+    """Whether some candidate row of C walks each state X into the goal, and which: the first to
+    arrive (ties: the nearer candidate)."""
+    sys, fl = policy.sys, policy.fl
+    found = np.zeros(len(X), dtype=bool)
+    rows = C[:, 0].copy()
     per = max(1, opt.batch // max(C.shape[1], 1))
     for a in range(0, len(X), per):
         Xa, Ca = X[a:a + per], C[a:a + per]
@@ -144,4 +171,4 @@ def choose(policy, X: np.ndarray, t: float, options: EntryOptions | None = None,
         ok = best < k
         found[a:a + per] = ok
         rows[a:a + per][ok] = Ca[ok, best[ok]]
-    return rows, found
+    return found, rows

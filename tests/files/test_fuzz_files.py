@@ -204,7 +204,7 @@ def _meta_mutations(meta: dict, rng: np.random.Generator):
     yield "system_params: an unknown one", _set(meta, ("system_params", "wheels"), 4)
     for path in (("goal",), ("goal", "period_s"), ("goal", "basin"), ("goal", "basin", "periods"),
                  ("goal_core_level",), ("build_options",), ("build_options", "entry"),
-                 ("build_options", "entry", "candidates"), ("build_report",), ("lookup",), ("branch_funnels",)):
+                 ("build_options", "entry", "candidates"), ("build_options", "entry", "group"), ("build_report",), ("lookup",), ("branch_funnels",)):
         for v in (-1, 0, 1e9, 10 ** 9, 1e300, float("nan"), "x", [], True, None):
             yield f"metadata {'.'.join(path)}: {v!r}", _set(meta, path, v)
 

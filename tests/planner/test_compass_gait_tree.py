@@ -375,6 +375,32 @@ def test_states_in_no_funnel_enter_by_simulation_and_walk_as_their_test_rollout_
     assert one.chosen[0] and one.committed[0]
 
 
+def test_entry_in_groups_finds_what_the_whole_search_finds(small_tree, walker):
+    """Candidates rolled out nearest first, a group at a time until one walks, find a walking
+    candidate for exactly the states that all candidates at once find (each rollout is the same
+    wherever it runs); the candidates are each piece's row of least V/rho, nearest piece first."""
+    from lqrtree.policy.entry import EntryOptions, candidates, choose
+    tree, _ = small_tree
+    X = walker.sample_states(walker.eval_region, np.random.default_rng(12), 120)
+    X = X[[not tree.contains(x) for x in X]][:40]
+    pol = BatchPolicy(tree)
+    pol.reset(len(X))
+    fl, rows = pol.fl, np.nonzero(pol.allowed)[0]
+    C = candidates(pol, X, 256)
+    for x, c in zip(X, C):
+        d = walker.wrap(x - fl.x0[rows])
+        ratio = np.einsum("ki,kij,kj->k", d, fl.form[rows], d) / fl.rho[rows]
+        order = np.argsort(ratio, kind="stable")
+        _, first = np.unique(fl.piece[rows][order], return_index=True)
+        np.testing.assert_array_equal(c, rows[order[np.sort(first)]])
+    whole = choose(pol, X, 0.0, EntryOptions(group=0))
+    staged = choose(pol, X, 0.0, EntryOptions(group=1))
+    assert whole[1].sum() >= 3 and C.shape[1] >= 4
+    np.testing.assert_array_equal(staged[1], whole[1])
+    rank = {(i, r): k for i, c in enumerate(candidates(pol, X, 256, (-0.15, 0.15))) for k, r in enumerate(c)}
+    assert all(rank[i, staged[0][i]] <= rank[i, whole[0][i]] for i in np.nonzero(whole[1])[0])
+
+
 def test_compiled_controller_gives_the_numpy_inputs_on_a_walker(small_tree, walker, monkeypatch):
     # through heel strikes (re-synchronised clocks, the feed-forward lead) from the gait and from
     # states in branch funnels: the compiled and the numpy calls agree
