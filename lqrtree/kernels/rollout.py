@@ -72,6 +72,21 @@ def impact_time(p, xp, up, tp, t, xdot):
     return min(max(tp + dti, tp), t)
 
 
+@template(models="hybrid", inline="always")
+def strike_seen(p, xp, up, tp, known, t, x, expected, xdot):
+    """Tracker.__call__'s look at one loop's state stream, from its last sample (tp, xp, input up;
+    ``known``: it has one) to this one (t, x): (t_imp, unexpected, hold) -- a strike seen there,
+    its instant if the loop's piece ends in one (``expected``; NaN: none seen), else whether it
+    was unexpected; the time since the last sample (0 for a loop's first)."""
+    t_imp, unexpected = np.nan, False
+    if known and seen_one(p, xp, x):
+        if expected:
+            t_imp = impact_time(p, xp, up, tp, t, xdot)
+        else:
+            unexpected = True
+    return t_imp, unexpected, (max(t - tp, 0.0) if known else 0.0)
+
+
 @template(inline="always")
 def bad_one(p, x):
     """simulation.freeze_falls's test of one state: a fall, or a coordinate not finite."""
@@ -128,13 +143,7 @@ def walker_rollout(p, X, piece, offset, xprev, tprev, uprev, known, t0, dt, step
             # ---- the policy's call (BatchPolicy.__call__, no re-look-up, no entry): an expected
             # impact seen in the state stream re-synchronises the clock (law), an unexpected one
             # enters the funnel looked up
-            t_imp, enter = np.nan, False
-            if kn and seen_one(p, xprev[i], x):
-                if imp[pc]:
-                    t_imp = impact_time(p, xprev[i], uprev[i], tp, t, k1)
-                else:
-                    enter = True
-            hold = max(t - tp, 0.0) if kn else 0.0
+            t_imp, enter, hold = strike_seen(p, xprev[i], uprev[i], tp, kn, t, x, imp[pc], k1)
             for j in range(n):
                 xprev[i, j] = x[j]
             tp, kn = t, True
@@ -184,14 +193,11 @@ def walker_seen(p, t, X, piece, xprev, tprev, uprev, imp, new, t_imp, hold):
     (0 for a loop's first); ``xprev`` and ``tprev`` become this sample."""
     xdot = np.empty(X.shape[1])
     for b in range(X.shape[0]):
-        known = np.isfinite(xprev[b]).all()
-        t_imp[b] = np.nan
-        if known and not new[b] and seen_one(p, xprev[b], X[b]):
-            if imp[piece[b]]:
-                t_imp[b] = impact_time(p, xprev[b], uprev[b], tprev[b], t[b], xdot)
-            else:
-                new[b] = True
-        hold[b] = max(t[b] - tprev[b], 0.0) if known else 0.0
+        # a loop not yet placed on a piece looks for no strike (its piece: none)
+        ti, unexpected, hold[b] = strike_seen(p, xprev[b], uprev[b], tprev[b], np.isfinite(xprev[b]).all(),
+                                              t[b], X[b], not new[b] and imp[piece[b]], xdot)
+        t_imp[b] = np.nan if new[b] else ti
+        new[b] = new[b] or unexpected
         xprev[b] = X[b]
         tprev[b] = t[b]
 
